@@ -1,0 +1,1 @@
+"""Scenario model, loaders, extraction and augmentation."""

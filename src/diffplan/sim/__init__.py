@@ -1,0 +1,1 @@
+"""Closed-loop simulation: ego controller, reactive agents, the stateless step."""
