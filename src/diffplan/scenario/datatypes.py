@@ -185,17 +185,17 @@ class LaneMap:
         return shapely.union_all([p for p in polys if not p.is_empty]).buffer(0)
 
     @cached_property
-    def _lane_tree(self) -> shapely.STRtree:
+    def lane_tree(self) -> shapely.STRtree:
         return shapely.STRtree([self.lanes[i].polygon for i in self.lane_ids])
 
     def lanes_containing(self, x: float, y: float) -> list[str]:
         """Ids of the lanes whose surface contains the point."""
-        hits = self._lane_tree.query(shapely.Point(x, y), predicate="intersects")
+        hits = self.lane_tree.query(shapely.Point(x, y), predicate="intersects")
         return [self.lane_ids[i] for i in hits]
 
     def lanes_near(self, x: float, y: float, radius: float) -> list[str]:
         """Ids of the lanes whose surface is within ``radius`` of the point."""
-        hits = self._lane_tree.query(shapely.Point(x, y).buffer(radius))
+        hits = self.lane_tree.query(shapely.Point(x, y).buffer(radius))
         return [self.lane_ids[i] for i in hits]
 
     def nearest_lane(self, x: float, y: float, heading: float | None = None,

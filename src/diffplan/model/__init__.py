@@ -1,0 +1,1 @@
+"""Learned components: scene encoder, planning/prediction decoders, semantics, optimizer."""

@@ -1,0 +1,1 @@
+"""Planners: the planner interface, rule-based baselines and the learned planner."""

@@ -1,0 +1,207 @@
+"""The closed-loop simulator: nuPlan's protocol (15 s at 0.1 s, planner every step, 2 s history).
+
+``SimWorld`` holds what does not change during a run (scenario, mode, vehicle, reactive paths);
+``SimState`` is everything that does; ``SimWorld.step(state, trajectory)`` is pure and
+deterministic: state in, new state out. ``run_scenario`` drives a planner through it and returns
+the ``SimulationLog`` every metric reads.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from diffplan.planning.interface import Planner, PlannerError, PlannerInitialization, PlannerInput, Trajectory
+from diffplan.scenario.datatypes import DT, HISTORY_STEPS, SIM_STEPS, AgentTracks, AgentType, LightState, Scenario
+from diffplan.sim.controller import BicycleConfig, BicycleState, LQRConfig, track_step
+from diffplan.sim.datatypes import EgoStates, Mode, SimulationLog, VehicleParameters
+from diffplan.sim.reactive import ACTIVE, ReactiveConfig, ReactiveState, ReactiveWorld
+
+Controller = Literal["lqr", "perfect"]
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    mode: Mode = "nonreactive"
+    steps: int = SIM_STEPS
+    history_steps: int = HISTORY_STEPS
+    controller: Controller = "lqr"  # "perfect": the ego follows the plan exactly (log playback)
+    vehicle: VehicleParameters = field(default_factory=VehicleParameters)
+    lqr: LQRConfig = field(default_factory=LQRConfig)
+    bicycle: BicycleConfig = field(default_factory=BicycleConfig)
+    reactive: ReactiveConfig = field(default_factory=ReactiveConfig)
+
+
+@dataclass(frozen=True, eq=False)
+class SimState:
+    iteration: int
+    ego: BicycleState  # B = 1
+    reactive: ReactiveState | None
+
+
+@dataclass(frozen=True, eq=False)
+class RunResult:
+    """A finished (or failed) run: the log, the planner's time per step and a failure reason."""
+
+    log: SimulationLog
+    planner_ms: NDArray[np.float64]
+    failure: str = ""
+
+
+def ego_to_states(ego: list[BicycleState]) -> EgoStates:
+    """Bicycle states as rear-axle EgoStates (body-frame lateral velocity and acceleration are 0
+    in a kinematic bicycle, as in nuPlan)."""
+    cat = {k: np.concatenate([getattr(e, k) for e in ego]) for k in ("x", "y", "heading", "v", "accel",
+                                                                     "steering", "yaw_rate")}
+    zeros = np.zeros_like(cat["x"])
+    return EgoStates(x=cat["x"], y=cat["y"], heading=cat["heading"], vx=cat["v"], vy=zeros, ax=cat["accel"],
+                     ay=zeros, yaw_rate=cat["yaw_rate"], steering_angle=cat["steering"])
+
+
+class SimWorld:
+    def __init__(self, scenario: Scenario, cfg: SimConfig = SimConfig()) -> None:
+        if scenario.ego_id is None:
+            raise ValueError(f"scenario {scenario.id} has no ego")
+        self.scenario = scenario
+        self.cfg = cfg
+        self.steps = min(cfg.steps, scenario.num_steps - 1 - scenario.current_step)
+        self.reactive = ReactiveWorld(scenario, cfg.reactive) if cfg.mode == "reactive" else None
+        tr = scenario.tracks
+        self.other_rows = np.array([r for r in range(tr.num_agents) if r != scenario.ego_index], dtype=np.intp)
+        self.expert = EgoStates.from_track(tr, scenario.ego_index, cfg.vehicle)
+
+    # ------------------------------------------------------------------ state
+    def initial_state(self) -> SimState:
+        c = self.scenario.current_step
+        e = self.expert
+        ego = BicycleState(x=e.x[c:c + 1], y=e.y[c:c + 1], heading=e.heading[c:c + 1], v=e.vx[c:c + 1],
+                           accel=e.ax[c:c + 1], steering=e.steering_angle[c:c + 1], steering_rate=np.zeros(1),
+                           yaw_rate=e.yaw_rate[c:c + 1], yaw_accel=np.zeros(1))
+        return SimState(0, ego, self.reactive.initial_state() if self.reactive else None)
+
+    def step(self, state: SimState, trajectory: Trajectory) -> SimState:
+        """Execute one planner trajectory for DT: the ego through the controller, agents by mode."""
+        v = self.cfg.vehicle
+        e = state.ego
+        if self.cfg.controller == "perfect":
+            p = trajectory.poses[0]
+            speed = float(trajectory.speeds[0]) if trajectory.speeds is not None else float(
+                np.hypot(p[0] - e.x[0], p[1] - e.y[0]) / DT)
+            yaw_rate = float((p[2] - e.heading[0] + np.pi) % (2 * np.pi) - np.pi) / DT
+            ego = BicycleState(x=p[:1].copy(), y=p[1:2].copy(), heading=p[2:3].copy(), v=np.array([speed]),
+                               accel=(np.array([speed]) - e.v) / DT, steering=np.arctan(
+                                   v.wheelbase * np.array([yaw_rate]) / max(speed, 0.2)),
+                               steering_rate=np.zeros(1), yaw_rate=np.array([yaw_rate]),
+                               yaw_accel=(np.array([yaw_rate]) - e.yaw_rate) / DT)
+        else:
+            poses = np.concatenate([np.stack([e.x, e.y, e.heading], axis=-1), trajectory.poses])[None]
+            ego = track_step(e, poses, v, DT, self.cfg.lqr, self.cfg.bicycle)
+        reactive = state.reactive
+        if self.reactive is not None and reactive is not None:
+            d = v.rear_axle_to_center
+            center = np.array([e.x[0] + d * np.cos(e.heading[0]), e.y[0] + d * np.sin(e.heading[0])])
+            reactive = self.reactive.step(reactive, self.scenario.current_step + state.iteration,
+                                          (center, float(e.heading[0]), v.length, v.width, float(e.v[0])), DT)
+        return SimState(state.iteration + 1, ego, reactive)
+
+    # ------------------------------------------------------------------ observations
+    def observe(self, state: SimState) -> AgentTracks:
+        """The other agents at this iteration, one step (N, 1); IDM agents replace their log rows."""
+        step = self.scenario.current_step + state.iteration
+        tr = self.scenario.tracks.select(self.other_rows).slice_time(step, step + 1)
+        if self.reactive is None or state.reactive is None:
+            return tr
+        cols = {f: getattr(tr, f).copy() for f in ("x", "y", "heading", "vx", "vy", "length", "width", "valid")}
+        poses = self.reactive.poses(state.reactive)
+        row_of = {int(r): k for k, r in enumerate(self.other_rows)}
+        for i, path in enumerate(self.reactive.paths):
+            k = row_of[path.row]
+            active = state.reactive.status[i] == ACTIVE
+            cols["valid"][k, 0] = active
+            if active:
+                x, y, h = poses[i]
+                sp = state.reactive.speed[i]
+                cols["x"][k, 0], cols["y"][k, 0], cols["heading"][k, 0] = x, y, h
+                cols["vx"][k, 0], cols["vy"][k, 0] = sp * np.cos(h), sp * np.sin(h)
+                cols["length"][k, 0], cols["width"][k, 0] = path.length, path.width
+        # moving vehicles that are not (yet / any more) IDM agents are absent in reactive mode
+        return AgentTracks(ids=tr.ids, types=tr.types, **cols)
+
+    def lights(self, state: SimState) -> dict[str, LightState]:
+        tl = self.scenario.traffic_lights
+        step = self.scenario.current_step + state.iteration
+        if not tl.lane_ids or step >= tl.states.shape[1]:
+            return {}
+        return {lid: LightState(int(s)) for lid, s in zip(tl.lane_ids, tl.states[:, step])}
+
+    def initialization(self) -> PlannerInitialization:
+        scn = self.scenario
+        r = scn.ego_index
+        last = int(np.flatnonzero(scn.tracks.valid[r])[-1])
+        goal = np.array([scn.tracks.x[r, last], scn.tracks.y[r, last], scn.tracks.heading[r, last]])
+        return PlannerInitialization(scenario_id=scn.id, map=scn.map, route=scn.route, goal=goal,
+                                     vehicle=self.cfg.vehicle)
+
+
+def _concat_tracks(cols: list[AgentTracks]) -> AgentTracks:
+    first = cols[0]
+    kw = {f: np.concatenate([getattr(c, f) for c in cols], axis=1)
+          for f in ("x", "y", "heading", "vx", "vy", "length", "width", "valid")}
+    return AgentTracks(ids=first.ids, types=first.types, **kw)
+
+
+def _history_input(world: SimWorld, states: list[SimState], observations: list[AgentTracks]) -> PlannerInput:
+    """The planner's 2 s buffer: logged past before the simulation start, simulated after it."""
+    h = world.cfg.history_steps
+    k = len(states) - 1
+    c = world.scenario.current_step
+    past = max(0, h - k)  # steps still taken from the log
+    e = world.expert
+    ego_parts = []
+    if past:
+        lo = max(0, c - past)
+        ego_parts.append(e.select(slice(lo, c)))
+    ego_parts.append(ego_to_states([s.ego for s in states[max(0, k - h):]]))
+    agent_cols = []
+    if past:
+        lo = max(0, c - past)
+        agent_cols.append(world.scenario.tracks.select(world.other_rows).slice_time(lo, c))
+    agent_cols += observations[max(0, k - h):]
+    return PlannerInput(iteration=k, time_s=k * DT, ego_history=EgoStates.stack(ego_parts),
+                        agents=_concat_tracks(agent_cols), traffic_lights=world.lights(states[-1]))
+
+
+def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfig()) -> RunResult:
+    """Simulate one scenario closed loop. A planner that raises or returns an unusable trajectory
+    ends the run; the log then holds the steps up to the failure and ``failure`` says why."""
+    world = SimWorld(scenario, cfg)
+    planner.initialize(world.initialization())
+    states = [world.initial_state()]
+    observations = [world.observe(states[0])]
+    times: list[float] = []
+    failure = ""
+    for _ in range(world.steps):
+        inp = _history_input(world, states, observations)
+        t0 = time.perf_counter()
+        try:
+            traj = planner.compute_trajectory(inp).validate()
+        except PlannerError as exc:
+            failure = f"planner returned an unusable trajectory at t={inp.time_s:.1f} s: {exc}"
+        except Exception as exc:  # a planner bug must not end the evaluation of other scenarios
+            failure = f"planner raised {type(exc).__name__} at t={inp.time_s:.1f} s: {exc}"
+        times.append((time.perf_counter() - t0) * 1e3)
+        if failure:
+            break
+        states.append(world.step(states[-1], traj))
+        observations.append(world.observe(states[-1]))
+    log = SimulationLog(scenario=scenario, timestamps=np.arange(len(states), dtype=np.float64) * DT,
+                        ego=ego_to_states([s.ego for s in states]), agents=_concat_tracks(observations),
+                        vehicle=cfg.vehicle, mode=cfg.mode, planner=planner.name)
+    return RunResult(log=log, planner_ms=np.asarray(times), failure=failure)
+
+
+__all__ = ["AgentType", "RunResult", "SimConfig", "SimState", "SimWorld", "run_scenario"]

@@ -1,0 +1,1 @@
+"""Pictures: BEV renders of scenarios and rollout animations."""
