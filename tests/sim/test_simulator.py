@@ -1,0 +1,94 @@
+"""The simulator: determinism, planner failures, reactive IDM agents, red lights."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from diffplan.planning.idm_planner import IDMPlanner
+from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
+from diffplan.planning.log_replay import LogReplayPlanner
+from diffplan.scenario.datatypes import LightState
+from diffplan.sim.simulator import SimConfig, run_scenario
+from tests.scenes import road_scenario
+
+
+class StandStill(Planner):
+    name = "stand-still"
+
+    def initialize(self, init: PlannerInitialization) -> None:
+        pass
+
+    def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
+        e = inp.ego_now
+        return Trajectory(poses=np.repeat(np.stack([e.x, e.y, e.heading], -1), 80, axis=0))
+
+
+class Broken(Planner):
+    name = "broken"
+
+    def __init__(self, mode: str) -> None:
+        self.mode = mode
+
+    def initialize(self, init: PlannerInitialization) -> None:
+        pass
+
+    def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
+        if inp.iteration == 5 and self.mode == "raise":
+            raise ValueError("boom")
+        poses = np.zeros((80, 3)) if self.mode != "short" else np.zeros((3, 3))
+        if self.mode == "nan" and inp.iteration == 5:
+            poses[0, 0] = np.nan
+        e = inp.ego_now
+        poses[:, 0] += e.x[0]
+        return Trajectory(poses=poses)
+
+
+def test_log_replay_follows_the_log_and_run_is_deterministic() -> None:
+    scn = road_scenario([(0, 0, 0, 10.0), (60, 3.5, 0, 10.0)])
+    a = run_scenario(scn, LogReplayPlanner(scn))
+    b = run_scenario(scn, LogReplayPlanner(scn))
+    assert a.failure == "" and len(a.log.ego) == 151
+    np.testing.assert_array_equal(a.log.ego.x, b.log.ego.x)
+    expert = a.log.expert()
+    assert np.abs(a.log.ego.x - expert.x).max() < 0.3
+    assert np.abs(a.log.ego.y - expert.y).max() < 1e-6
+
+
+def test_planner_failures_are_recorded_not_raised() -> None:
+    scn = road_scenario([(0, 0, 0, 10.0)])
+    for mode, text in (("raise", "raised ValueError"), ("nan", "non-finite"), ("short", "needs >=")):
+        r = run_scenario(scn, Broken(mode))
+        assert text in r.failure
+        assert len(r.log.ego) == len(r.log.timestamps) < 151
+
+
+def test_reactive_agent_stops_behind_a_standing_ego() -> None:
+    # ego stands at x = 20 m; an agent 60 m behind at 10 m/s must stop behind it
+    scn = road_scenario([(20, 0, 0, 0.0), (-60, 0, 0, 10.0)])
+    r = run_scenario(scn, StandStill(), SimConfig(mode="reactive"))
+    ego_rear = r.log.ego.x - 1.127
+    agent_front = r.log.agents.x[0] + 4.5 / 2
+    gap = ego_rear - agent_front
+    assert gap.min() > 0.5  # IDM min gap 1 m, never a collision
+    assert r.log.agents.vx[0, -1] < 0.1
+    # in non-reactive mode the same agent replays the log and drives through the ego
+    r = run_scenario(scn, StandStill(), SimConfig(mode="nonreactive"))
+    assert (r.log.ego.x - 1.127 - (r.log.agents.x[0] + 2.25)).min() < 0
+
+
+def test_reactive_agent_stops_at_red_light() -> None:
+    scn = road_scenario([(180, 3.5, 0, 0.0), (100, 0, 0, 10.0)], lights={"L0_2": LightState.RED},
+                        route=("L1_0", "L1_1", "L1_2", "L1_3"))
+    r = run_scenario(scn, StandStill(), SimConfig(mode="reactive"))
+    front = r.log.agents.x[0] + 2.25
+    assert front.max() <= 200.0 + 0.5  # lane L0_2 starts at x = 200
+    assert r.log.agents.vx[0, -1] < 0.5
+
+
+def test_idm_planner_follows_a_slower_lead_without_collision() -> None:
+    scn = road_scenario([(0, 0, 0, 10.0), (40, 0, 0, 5.0)])
+    r = run_scenario(scn, IDMPlanner())
+    gap = r.log.agents.x[0] - 2.25 - (r.log.ego.x + 4.049)
+    assert r.failure == ""
+    assert gap.min() > 1.0
+    assert abs(r.log.ego.vx[-1] - 5.0) < 1.0
