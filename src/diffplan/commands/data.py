@@ -81,6 +81,8 @@ def generate_sumo_cmd(args: argparse.Namespace) -> int:
         for name, desc in sumo_gen.list_networks():
             print(f"{name:20s} {desc}")
         return 0
+    if args.output is None:
+        raise DataError("-", "--output", None, "generate-sumo needs -o DIR")
     network = args.network or sumo_gen.DEFAULT_NETWORK
     out = sumo_gen.generate(network, args.output, minutes=args.minutes, seed=args.seed)
     print(f"wrote {out}")

@@ -2,8 +2,9 @@
 
 As in nuplan-devkit's ``IDMPlanner``: the path is fixed at the first step; every step an
 occupancy map of the objects within 40 m and of the red lanes on the route is built; 16 samples at
-0.5 s are propagated with IDM, where the leader is the object nearest to the ego's footprint among
-those that intersect the path ahead (buffered by half the ego width), or the end of the path.
+0.5 s are propagated with IDM, where the leader is the object nearest to the (propagated) ego
+footprint among those that intersect the path ahead (buffered by half the ego width), or the end of
+the path.
 One deliberate difference: a red lane the ego is already inside is not an obstacle (nuPlan would
 brake to a stop inside the intersection).
 """
@@ -80,6 +81,10 @@ class IDMPlanner(Planner):
                                  self.cfg.idm, self.cfg.sample_interval)
             progress = progress + step_p
             samples.append(float(progress[0]))
+            # nuPlan moves the ego state (and so its footprint) to the propagated pose on the path
+            x, y, heading = path.pose_at(np.clip(progress, 0.0, path.length))[0]
+            ego_poly = shapely.Polygon(box_corners(np.array(x), np.array(y), np.array(heading),
+                                                   np.array(vehicle.length), np.array(vehicle.width)))
         # sample the 0.5 s IDM states at 0.1 s (linear interpolation, as nuPlan's InterpolatedTrajectory)
         t_coarse = np.arange(len(samples)) * self.cfg.sample_interval
         t_fine = np.arange(1, round(t_coarse[-1] / DT) + 1) * DT

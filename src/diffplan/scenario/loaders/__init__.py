@@ -35,12 +35,11 @@ class LoaderSpec:
     description: str
 
 
-def _has(path: Path, pattern: str) -> bool:
+def _has(path: Path, pattern: str, depth: int = 3) -> bool:
+    """A file named like ``pattern`` is ``path``, beside it, or up to ``depth`` folders below it."""
     if path.is_file():
-        return path.match(pattern)
-    return any(True for _ in path.glob(pattern)) or any(True for _ in path.glob("*/" + pattern)) or any(
-        True for _ in path.glob("*/*/" + pattern)
-    )
+        return path.match(pattern) or any(True for _ in path.parent.glob(pattern))
+    return any(any(True for _ in path.glob("*/" * d + pattern)) for d in range(depth + 1))
 
 
 def _detect_tafbw(p: Path) -> bool:

@@ -1,0 +1,74 @@
+"""``diffplan evaluate`` and ``diffplan split hard``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from diffplan.errors import DiffplanError
+from diffplan.evaluation.planners import PlannerSpec
+from diffplan.evaluation.report import print_tables, summary, wide_console, write_summary
+from diffplan.evaluation.runner import evaluate, evaluate_scenario
+from diffplan.evaluation.scenarios import load_scenarios
+from diffplan.evaluation.split import hard_split, read_split, write_split
+from diffplan.sim.simulator import SimConfig
+
+
+def _options(pairs: list[str]) -> tuple[tuple[str, str], ...]:
+    out = []
+    for p in pairs:
+        if "=" not in p:
+            raise DiffplanError(f"--option expects KEY=VALUE, got {p!r}")
+        k, v = p.split("=", 1)
+        out.append((k, v))
+    return tuple(out)
+
+
+def evaluate_cmd(args: argparse.Namespace) -> int:
+    console = wide_console()
+    ids = read_split(args.split) if args.split else None
+    scenarios = load_scenarios(args.data, args.fmt, ids=ids)
+    if args.types:
+        scenarios = [s for s in scenarios if s.metadata.scenario_type in set(args.types)]
+    if args.max_scenarios:
+        scenarios = scenarios[: args.max_scenarios]
+    if not scenarios:
+        raise DiffplanError("no closed-loop scenarios to evaluate (check --data, --split and --types)")
+    spec = PlannerSpec(args.planner, args.checkpoint, _options(args.option or []))
+    cfg = SimConfig(mode=args.mode, controller=args.controller)
+    results = evaluate(scenarios, spec, cfg, workers=args.workers, ray_address=args.ray_address)
+    out: Path = args.output
+    data = summary(results, args.planner, args.mode, [str(p) for p in args.data])
+    write_summary(out / "summary.json", data)
+    print_tables(results, f"{args.planner} ({args.mode}): score {data['score']:.2f} on {len(results)} scenarios",
+                 console)
+    chosen = list(args.animate_ids or [])
+    if args.animate:
+        worst = sorted(results, key=lambda r: (r.score, r.scenario_id))[: args.animate]
+        chosen += [r.scenario_id for r in worst if r.scenario_id not in chosen]
+    by_id = {s.id: s for s in scenarios}
+    if chosen:
+        from diffplan.viz.animate import animate_log
+
+        for sid in chosen:
+            if sid not in by_id:
+                raise DiffplanError(f"--animate-ids: unknown scenario {sid!r}")
+            result, run = evaluate_scenario(by_id[sid], spec, cfg)  # deterministic: same run again
+            p = animate_log(run.log, out / "animations" / f"{sid}.gif",
+                            title=f"{sid} score {result.score:.2f}")
+            console.print(f"animation: {p}")
+    console.print(f"summary: {out / 'summary.json'}")
+    return 0
+
+
+def split_cmd(args: argparse.Namespace) -> int:
+    scenarios = load_scenarios(args.data, args.fmt)
+    if not scenarios:
+        raise DiffplanError("no closed-loop scenarios in the data")
+    results = evaluate(scenarios, PlannerSpec("pdm-closed"), SimConfig(mode="nonreactive"), workers=args.workers)
+    ids = hard_split(results, args.per_type)
+    rule = (f"per scenario type, the {args.per_type} scenarios with the lowest PDM-Closed non-reactive score "
+            "(ties by id)")
+    write_split(args.output, ids, rule, [str(p) for p in args.data])
+    print(f"wrote {args.output}: {len(ids)} of {len(scenarios)} scenarios")
+    return 0

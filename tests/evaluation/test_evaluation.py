@@ -1,0 +1,84 @@
+"""The evaluator end to end on hand-built scenarios: scores, failures, summary, splits, Ray."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from diffplan.errors import DataError
+from diffplan.evaluation.planners import PlannerSpec
+from diffplan.evaluation.report import summary
+from diffplan.evaluation.runner import ScenarioResult, evaluate
+from diffplan.evaluation.split import hard_split, read_split, write_split
+from diffplan.sim.simulator import SimConfig
+from tests.scenes import road_scenario
+
+
+def scenarios() -> list:
+    base = road_scenario([(0, 0, 0, 10.0), (60, 0, 0, 10.0)])
+    crash = road_scenario([(0, 0, 0, 10.0), (70, 0, 0, 0.0)])  # the log drives into a stopped car
+    return [replace(base, id="free", metadata=replace(base.metadata, scenario_type="nominal")),
+            replace(crash, id="crash", metadata=replace(crash.metadata, scenario_type="following_lane_with_lead"))]
+
+
+def test_log_replay_scores_and_zeroes_the_logged_collision() -> None:
+    res = evaluate(scenarios(), PlannerSpec("log-replay"), SimConfig(), progress=False)
+    by = {r.scenario_id: r for r in res}
+    assert by["free"].score > 0.9
+    assert by["crash"].score == 0.0
+    assert "no_ego_at_fault_collisions" in by["crash"].failure
+
+
+def test_idm_avoids_the_stopped_car_that_the_log_hits() -> None:
+    res = evaluate(scenarios(), PlannerSpec("idm"), SimConfig(), progress=False)
+    assert {r.scenario_id: r.metrics["no_ego_at_fault_collisions"] for r in res}["crash"] == 1.0
+
+
+def test_summary_has_the_documented_keys() -> None:
+    res = evaluate(scenarios()[:1], PlannerSpec("idm"), SimConfig(), progress=False)
+    s = summary(res, "idm", "nonreactive", ["x"])
+    assert {"score", "num_scenarios", "metrics", "per_scenario", "per_type"} <= set(s)
+    row = s["per_scenario"][0]
+    assert {"id", "type", "score", "failure", "metrics"} <= set(row)
+    json.dumps(s)  # serialisable
+
+
+def test_hard_split_keeps_the_lowest_per_type_and_round_trips(tmp_path: Path) -> None:
+    rs = [ScenarioResult(f"s{i}", "a" if i < 3 else "b", "x", score, {}, "") for i, score in
+          enumerate([0.9, 0.1, 0.5, 0.3, 0.2])]
+    ids = hard_split(rs, per_type=2)
+    assert ids == ["s1", "s2", "s3", "s4"]
+    p = write_split(tmp_path / "split.json", ids, "rule", ["data"])
+    assert read_split(p) == ids
+    (tmp_path / "bad.json").write_text('{"scenario_ids": [1]}')
+    with pytest.raises(DataError, match="scenario_ids"):
+        read_split(tmp_path / "bad.json")
+
+
+@pytest.mark.slow
+def test_ray_results_equal_serial_results_and_leave_nothing_behind() -> None:
+    scns = scenarios()
+    serial = evaluate(scns, PlannerSpec("idm"), SimConfig(), progress=False)
+    home_ray = Path.home() / ".ray"
+    had_home_ray = home_ray.exists()
+    parallel = evaluate(scns, PlannerSpec("idm"), SimConfig(), workers=2, progress=False)
+    assert [r.score for r in serial] == [r.score for r in parallel]
+    assert [r.metrics for r in serial] == [r.metrics for r in parallel]
+    assert home_ray.exists() == had_home_ray
+    left = subprocess.run(["pgrep", "-f", "raylet|gcs_server"], capture_output=True, text=True).stdout.split()
+    assert [p for p in left if int(p) != os.getpid()] == []
+
+
+def test_cli_reports_bad_input_in_one_line(tmp_path: Path) -> None:
+    out = subprocess.run([sys.executable, "-m", "diffplan.cli", "evaluate", "--planner", "idm", "--data",
+                          str(tmp_path / "missing"), "-o", str(tmp_path / "o")], capture_output=True, text=True)
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    assert str(tmp_path / "missing") in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
