@@ -42,6 +42,8 @@ class ExtractionConfig:
     min_travel_m: float = 5.0  # an ego that moves less over the whole window is a parked car
     max_speed_mps: float = 40.0  # plausibility: faster is a tracking error
     max_step_jump_m: float = 5.0  # plausibility: a jump per 0.1 s step larger than this is a teleport
+    max_accel_mps2: float = 8.0  # plausibility: speed change over 0.5 s, beyond any car's brakes
+    max_heading_step_rad: float = 1.0  # plausibility: heading turn in one step (a flipped box)
 
     @property
     def window_steps(self) -> int:
@@ -64,8 +66,12 @@ def _plausible(log: Scenario, row: int, start: int, stop: int, cfg: ExtractionCo
     x, y = tr.x[row, start:stop], tr.y[row, start:stop]
     steps = np.hypot(np.diff(x), np.diff(y))
     travel = float(steps.sum())
+    speed = tr.speed[row, start:stop]
+    accel = np.abs(speed[5:] - speed[:-5]) / 0.5
+    turn = np.abs(wrap_angle(np.diff(tr.heading[row, start:stop])))
     return (travel >= cfg.min_travel_m and float(steps.max(initial=0.0)) <= cfg.max_step_jump_m
-            and float(tr.speed[row, start:stop].max()) <= cfg.max_speed_mps)
+            and float(speed.max()) <= cfg.max_speed_mps and float(accel.max(initial=0.0)) <= cfg.max_accel_mps2
+            and float(turn.max(initial=0.0)) <= cfg.max_heading_step_rad)
 
 
 def ego_windows(log: Scenario, cfg: ExtractionConfig = ExtractionConfig()) -> list[tuple[str, int]]:

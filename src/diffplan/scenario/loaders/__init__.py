@@ -111,8 +111,19 @@ def find_recordings(path: Path, fmt: str | None = None) -> list[tuple[str, Path]
                         f"({', '.join(_REGISTRY)})")
     found: list[tuple[str, Path]] = []
     for name in formats:
-        found += [(name, rec) for rec in sorted(get_loader(name).find_recordings(path))]
+        found += [(name, rec) for rec in sorted(_find(name, path, depth=2))]
     return found
+
+
+def _find(name: str, path: Path, depth: int) -> list[Path]:
+    """The loader's own search, or, on a mixed root where it finds nothing, its search in the
+    sub-folders that hold its format."""
+    recs = get_loader(name).find_recordings(path)
+    if recs or depth == 0 or not path.is_dir():
+        return recs
+    spec = _REGISTRY[name]
+    return [r for sub in sorted(p for p in path.iterdir() if p.is_dir() and spec.detect(p))
+            for r in _find(name, sub, depth - 1)]
 
 
 def iter_logs(paths: list[Path], fmt: str | None = None) -> Iterator[Scenario]:

@@ -32,7 +32,9 @@ motion at more than ``PSI_OPPOSED_LIMIT`` of the steps faster than ``CONSISTENT_
 k733_2018-05-02 stores psi modulo pi: a third of its steps point backwards), psi is taken modulo
 pi and turned by pi wherever it points against the reference direction: the velocity direction
 where the speed is at least ``MOVING_SPEED``, held from the nearest earlier (else later) such step.
-Otherwise psi is kept as it is (so noise in the motion of a parked bike cannot turn it). Without
+Otherwise psi is kept where the agent moves faster than ``MOVING_SPEED`` and turned by pi where it
+is slower and points against the held direction of motion, for vehicles only (the tracker flips psi of cars that stop
+and roll back a few centimetres; k733_2020-09-15 has such flips at the stop lines). Without
 ``psi_rad`` (pedestrian files) the reference direction is the heading (0 for a track that never moves).
 
 Metadata (``meta_data.csv``, the row whose ``id`` is NNN): location from ``locationId``, start
@@ -62,6 +64,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
+from scipy.signal import savgol_filter
 
 from diffplan.errors import DataError
 from diffplan.scenario.datatypes import (
@@ -98,6 +101,7 @@ DEFAULT_SIZES: Mapping[AgentType, tuple[float, float]] = {
     AgentType.VEHICLE: (4.5, 2.0), AgentType.PEDESTRIAN: (0.5, 0.5), AgentType.CYCLIST: (1.8, 0.6),
     AgentType.STATIC: (1.0, 1.0),
 }
+SAVGOL_WINDOW = 11  #: steps (1.1 s) of the smoothing derivative for position-derived velocities
 MOVING_SPEED = 1.0  #: m/s above which the direction of motion defines the reference heading
 CONSISTENT_SPEED = 2.0  #: m/s; steps this fast judge whether CSV velocities agree with the positions
 CONSISTENT_RATIO = (0.8, 1.25)
@@ -327,6 +331,22 @@ def _predicted(chosen: list[int], later: list[NDArray[np.intp]], at: int, step: 
 
 # ---------------------------------------------------------------- kinematics
 
+def smoothed_velocity(x: FloatArray, y: FloatArray, valid: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray]:
+    """(N, T) velocities as the Savitzky-Golay derivative (window SAVGOL_WINDOW, order 2) of the
+    positions over each run of consecutive valid steps; runs shorter than the window fall back to
+    central differences. Roadside tracks jitter by centimetres per step, which plain differences
+    turn into accelerations of tens of m/s^2."""
+    vx, vy = velocity_from_positions(x, y, valid)
+    for i in range(valid.shape[0]):
+        padded = np.concatenate([[False], valid[i], [False]]).astype(np.int8)
+        edges = np.flatnonzero(np.diff(padded))
+        for a, b in zip(edges[0::2], edges[1::2]):
+            if b - a >= SAVGOL_WINDOW:
+                vx[i, a:b] = savgol_filter(x[i, a:b], SAVGOL_WINDOW, 2, deriv=1, delta=DT)
+                vy[i, a:b] = savgol_filter(y[i, a:b], SAVGOL_WINDOW, 2, deriv=1, delta=DT)
+    return vx, vy
+
+
 def velocity_from_positions(x: FloatArray, y: FloatArray, valid: NDArray[np.bool_]) -> tuple[FloatArray, FloatArray]:
     """(N, T) velocities by central differences over valid neighbours; NaN where a step has none."""
     prev = np.zeros_like(valid)
@@ -365,13 +385,16 @@ def psi_is_modulo_pi(psi: FloatArray, vx: FloatArray, vy: FloatArray, valid: NDA
 
 
 def resolve_heading(psi: FloatArray, vx: FloatArray, vy: FloatArray, valid: NDArray[np.bool_],
-                    modulo_pi: bool) -> FloatArray:
+                    modulo_pi: bool, vehicle: NDArray[np.bool_] | None = None) -> FloatArray:
     """Heading (N, T) from psi and the direction of motion (module docstring)."""
     moving = valid & (np.hypot(vx, vy) >= MOVING_SPEED)
     ref = pd.DataFrame(np.where(moving, np.arctan2(vy, vx), np.nan)).ffill(axis=1).bfill(axis=1).to_numpy()
     has_psi = np.isfinite(psi)
-    if modulo_pi:
-        psi = np.where(np.isfinite(ref) & (np.cos(psi - ref) < 0.0), psi + np.pi, psi)
+    # below MOVING_SPEED the tracker's psi can flip by pi (a car rolling back a few cm at a stop
+    # line): there the held direction of motion decides, at every step when psi is modulo pi
+    slow_vehicle = ~moving & (np.ones(len(psi), bool) if vehicle is None else vehicle)[:, None]
+    turn = np.isfinite(ref) & (np.cos(psi - ref) < 0.0) & (modulo_pi | slow_vehicle)
+    psi = np.where(turn, psi + np.pi, psi)
     heading = np.where(has_psi, psi, np.nan_to_num(ref))
     return np.where(valid, (heading + np.pi) % (2.0 * np.pi) - np.pi, 0.0)
 
@@ -401,7 +424,7 @@ def _tracks(rows: _Rows, velocity: str) -> tuple[AgentTracks, int]:
     _fill_sizes(grid, types)
     vx, vy = _velocities(grid, valid, velocity)
     modulo_pi = psi_is_modulo_pi(grid["psi_rad"], vx, vy, valid)
-    heading = resolve_heading(grid["psi_rad"], vx, vy, valid, modulo_pi)
+    heading = resolve_heading(grid["psi_rad"], vx, vy, valid, modulo_pi, types == AgentType.VEHICLE)
     arrays = {k: np.where(valid, v, 0.0) for k, v in
               (("x", grid["x"]), ("y", grid["y"]), ("vx", vx), ("vy", vy), ("length", grid["length"]),
                ("width", grid["width"]))}
@@ -447,7 +470,7 @@ def _fill_sizes(grid: dict[str, FloatArray], types: NDArray[np.int8]) -> None:
 def _velocities(grid: dict[str, FloatArray], valid: NDArray[np.bool_], velocity: str) -> tuple[FloatArray, FloatArray]:
     if velocity == "csv":
         return grid["vx"], grid["vy"]
-    px, py = velocity_from_positions(grid["x"], grid["y"], valid)
+    px, py = smoothed_velocity(grid["x"], grid["y"], valid)
     if velocity == "auto" and csv_velocity_agrees(grid["vx"], grid["vy"], px, py) is not False:
         return grid["vx"], grid["vy"]
     # a step without a valid neighbour has no derivative: keep the CSV value there
