@@ -89,7 +89,7 @@ def local_ray(workers: int, address: str | None = None) -> Iterator[Any]:
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     import ray
-    from ray._raylet import Config
+    from ray._raylet import Config  # type: ignore[attr-defined]
 
     Config.initialize("")  # re-read RAY_AUTH_MODE if ray was imported before (as Ray's own token setup does)
     try:
