@@ -94,7 +94,7 @@ def _velocity_fit_matrix(num_disp: int, dt: float, jerk_penalty: float) -> Float
         band[i, i], band[i, i + 1] = -1.0, 1.0
     r = np.hstack([np.zeros((len(band), 1)), band])
     # positive definite (a is triangular with a non-zero diagonal): a solve equals nuPlan's pinv
-    out: FloatArray = np.linalg.solve(a.T @ a + jerk_penalty * r.T @ r, a.T)
+    out: FloatArray = np.asarray(np.linalg.solve(a.T @ a + jerk_penalty * r.T @ r, a.T), dtype=np.float64)
     return out
 
 
