@@ -45,7 +45,7 @@ def raw_read(fmt: str, rec: Path) -> float:
             osm.read_bytes()
     elif fmt == "nuscenes":
         with rec.open("rb") as f:
-            pickle.load(f)  # noqa: S301 - our own benchmark on the shared data; the loader never does this
+            pickle.load(f)  # the raw floor, on the shared data only; the loader never unpickles like this
     elif fmt == "av2-forecasting":
         pq.read_table(rec)
         for js in rec.parent.glob("log_map_archive_*.json"):

@@ -47,5 +47,5 @@ def test_truncated_archive_is_a_data_error(data_root: Path, tmp_path: Path) -> N
     log = loader.load_recording(data_root / "nuscenes-mini" / "sd_nuscenes_v1.0-mini_scene-0757.pkl")
     p = save_scenario(log, tmp_path / "s.npz")
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
-    with pytest.raises(DataError, match="s.npz"):
+    with pytest.raises(DataError, match=r"s\.npz"):
         load_scenario(p)

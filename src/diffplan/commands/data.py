@@ -6,10 +6,10 @@ import argparse
 from collections import Counter
 from pathlib import Path
 
-from rich.console import Console
 from rich.table import Table
 
 from diffplan.errors import DataError
+from diffplan.evaluation.report import wide_console
 from diffplan.scenario.datatypes import AgentType, Scenario
 from diffplan.scenario.extraction import SCENARIO_TYPES, count_types, extract_scenarios
 from diffplan.scenario.loaders import find_recordings, get_loader
@@ -20,7 +20,7 @@ def _logs(path: Path, fmt: str | None) -> list[tuple[str, Scenario]]:
 
 
 def inspect_cmd(args: argparse.Namespace) -> int:
-    console = Console()
+    console = wide_console()
     logs = _logs(args.path, args.fmt)
     table = Table(title=f"diffplan data inspect {args.path}")
     for col in ("source", "recording", "steps", "duration s", "rate Hz", "vehicles", "peds", "cyclists",
