@@ -1,0 +1,424 @@
+"""The on-disk training cache and the PyTorch Dataset that streams it.
+
+Layout of a cache directory ``DIR``:
+
+- ``DIR/chunks/NNNN_KKK.npz``: up to ``chunk_size`` samples of one recording, one stacked array per
+  ``PlanningFeatures`` field (read with ``allow_pickle=False``);
+- ``DIR/samples.json``: per-sample metadata (id, source, recording, subject, step, time, augmented,
+  behaviours, split, chunk, row);
+- ``DIR/manifest.json``: schema version, ``num_samples``, counts per source / behaviour / split, the
+  options used (including a fingerprint of the input files), the split rule and its result, the
+  augmentation report, and the sha256 of every chunk and of ``samples.json``.
+
+A cache is *usable* only if its schema version and options match and every checksum verifies.
+``build_dataset`` reuses a usable cache and rebuilds anything else; it writes into a temporary
+directory beside ``DIR`` and renames it into place, so a crash never leaves a half-written cache.
+``CachedDataset`` refuses (DataError) a cache that is corrupted or of another schema.
+
+Train/val split, by recording so that no log is on both sides: per source, recordings sorted by
+name, every 4th (index 3, 7, ...) goes to val; a source with 2 or 3 recordings sends its last one
+to val; a source with a single recording (e.g. one SUMO seed) stays in train, and the manifest
+says so in ``split.notes``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections import Counter, OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+from numpy.typing import NDArray
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from diffplan.errors import DataError
+from diffplan.features.batch import FeatureConfig, PlanningBatch, PlanningFeatures, collate
+from diffplan.features.builder import features_from_scenario
+from diffplan.scenario.augmentation import (
+    BEHAVIOURS,
+    AugmentationReport,
+    AugmentConfig,
+    Mode,
+    combine,
+    plan_samples,
+    recenter,
+)
+from diffplan.scenario.loaders import find_recordings, get_loader
+
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+INDEX = "samples.json"
+CHUNK_DIR = "chunks"
+SPLITS = ("train", "val")
+VAL_EVERY = 4
+SPLIT_RULE = ("per source, recordings sorted by name; every 4th (index 3, 7, ...) to val; a source with 2-3 "
+              "recordings sends its last to val; a source with one recording stays in train")
+REBUILD = "rebuild it with `diffplan dataset build`"
+_FIELDS = tuple(f.name for f in fields(PlanningFeatures))
+
+Progress = Callable[[int, int, str], None]
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The parsed ``manifest.json`` (``data`` is the whole document; the fields are shortcuts)."""
+
+    path: Path
+    schema_version: int
+    num_samples: int
+    per_source: dict[str, int]
+    per_behaviour: dict[str, int]
+    per_split: dict[str, int]
+    options: dict[str, Any]
+    data: dict[str, Any]
+
+    @property
+    def chunks(self) -> list[dict[str, Any]]:
+        return list(self.data["chunks"])
+
+    @property
+    def split(self) -> dict[str, Any]:
+        return dict(self.data["split"])
+
+
+# ------------------------------------------------------------------ split
+
+def split_recordings(recordings: Sequence[tuple[str, str]]) -> tuple[dict[tuple[str, str], str], list[str]]:
+    """(source, recording) -> "train" | "val" by SPLIT_RULE, and notes on single-recording sources."""
+    out: dict[tuple[str, str], str] = {}
+    notes: list[str] = []
+    by_source: dict[str, list[str]] = {}
+    for source, rec in recordings:
+        by_source.setdefault(source, [])
+        if rec not in by_source[source]:
+            by_source[source].append(rec)
+    for source, recs in sorted(by_source.items()):
+        names = sorted(recs)
+        val = {names[i] for i in range(len(names)) if i % VAL_EVERY == VAL_EVERY - 1}
+        if len(names) >= 2 and not val:
+            val = {names[-1]}
+        if len(names) == 1:
+            notes.append(f"source {source} has a single recording ({names[0]}): train only, no val data")
+        out.update({(source, n): "val" if n in val else "train" for n in names})
+    return out, notes
+
+
+# ------------------------------------------------------------------ checksums and options
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fingerprint(recordings: Sequence[tuple[str, Path]]) -> list[dict[str, Any]]:
+    """Size and modification time of each recording's files (a changed input makes the cache stale)."""
+    out = []
+    for fmt, rec in recordings:
+        files = sorted(p for p in rec.iterdir() if p.is_file()) if rec.is_dir() else [rec]
+        out.append({"format": fmt, "path": str(rec.resolve()),
+                    "files": [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files]})
+    return out
+
+
+def dataset_options(paths: Sequence[Path], aug: AugmentConfig, cfg: FeatureConfig, fmt: str | None,
+                    chunk_size: int) -> dict[str, Any]:
+    """Everything that determines a cache's content (compared as JSON to decide reuse)."""
+    recordings = [r for p in paths for r in find_recordings(Path(p), fmt)]
+    if not recordings:
+        raise DataError(", ".join(map(str, paths)), "--data", [str(p) for p in paths], "no recordings found")
+    opts = {"data": [str(Path(p).resolve()) for p in paths], "format": fmt, "augment": aug.mode,
+            "radius_m": aug.radius_m, "seed": aug.seed, "sample_every": aug.sample_every, "chunk_size": chunk_size,
+            "augmentation": asdict(aug), "features": asdict(cfg), "inputs": _fingerprint(recordings)}
+    return json.loads(json.dumps(opts))
+
+
+def _read_manifest(root: Path) -> dict[str, Any]:
+    path = root / MANIFEST
+    if not path.is_file():
+        raise DataError(path, "manifest", None, f"no dataset cache here; {REBUILD}")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(path, "manifest", None, f"unreadable ({exc}); {REBUILD}") from exc
+    keys = ("schema_version", "num_samples", "options", "chunks", "index_sha256", "per_source", "per_behaviour",
+            "per_split", "split")
+    missing = [k for k in keys if not isinstance(data, dict) or k not in data]
+    if missing:
+        raise DataError(path, missing[0], None, f"missing from the manifest; {REBUILD}")
+    if data["schema_version"] != SCHEMA_VERSION:
+        raise DataError(path, "schema_version", data["schema_version"],
+                        f"this diffplan reads schema {SCHEMA_VERSION}: the cache is stale; {REBUILD}")
+    return dict(data)
+
+
+def _verify(root: Path, data: dict[str, Any], split: str | None = None) -> None:
+    """Every checksum (of the index and of the split's chunks, all chunks when split is None)."""
+    index = root / INDEX
+    if not index.is_file() or _sha256(index) != data["index_sha256"]:
+        raise DataError(index, "index_sha256", data["index_sha256"], f"sample index missing or corrupted; {REBUILD}")
+    for chunk in data["chunks"]:
+        if split is not None and chunk["split"] != split:
+            continue
+        path = root / chunk["file"]
+        if not path.is_file():
+            raise DataError(path, "chunk", chunk["file"], f"chunk missing; {REBUILD}")
+        if _sha256(path) != chunk["sha256"]:
+            raise DataError(path, "sha256", chunk["sha256"], f"chunk checksum mismatch (corrupted); {REBUILD}")
+
+
+def _manifest(root: Path, data: dict[str, Any]) -> Manifest:
+    return Manifest(path=root / MANIFEST, schema_version=int(data["schema_version"]),
+                    num_samples=int(data["num_samples"]), per_source=dict(data["per_source"]),
+                    per_behaviour=dict(data["per_behaviour"]), per_split=dict(data["per_split"]),
+                    options=dict(data["options"]), data=data)
+
+
+def open_manifest(root: Path | str, verify: bool = True) -> Manifest:
+    """The manifest of a usable cache; DataError when it is missing, stale or corrupted."""
+    root = Path(root)
+    data = _read_manifest(root)
+    if verify:
+        _verify(root, data)
+    return _manifest(root, data)
+
+
+def cache_problem(root: Path, options: dict[str, Any]) -> str | None:
+    """Why the cache at ``root`` cannot be reused for ``options`` (None: it can)."""
+    try:
+        data = _read_manifest(root)
+    except DataError as exc:
+        return exc.reason
+    if data["options"] != options:
+        diff = sorted(k for k in set(data["options"]) | set(options) if data["options"].get(k) != options.get(k))
+        return f"built with other options ({', '.join(diff)})"
+    try:
+        _verify(root, data)
+    except DataError as exc:
+        return f"{exc.path}: {exc.reason}"
+    return None
+
+
+# ------------------------------------------------------------------ building
+
+class _ChunkWriter:
+    """Buffers the samples of one recording and writes them as chunks of ``size``."""
+
+    def __init__(self, root: Path, rec_index: int, size: int) -> None:
+        self.root, self.rec_index, self.size = root, rec_index, size
+        self.buffer: list[PlanningFeatures] = []
+        self.chunks: list[dict[str, Any]] = []
+
+    def add(self, features: PlanningFeatures) -> tuple[int, int]:
+        """(chunk number within this recording, row) the sample will have."""
+        self.buffer.append(features)
+        where = (len(self.chunks), len(self.buffer) - 1)
+        if len(self.buffer) >= self.size:
+            self.flush()
+        return where
+
+    def flush(self) -> None:
+        if not self.buffer:
+            return
+        rel = f"{CHUNK_DIR}/{self.rec_index:04d}_{len(self.chunks):03d}.npz"
+        arrays = {name: np.stack([getattr(f, name) for f in self.buffer]) for name in _FIELDS}
+        np.savez_compressed(self.root / rel, allow_pickle=False, **arrays)
+        self.chunks.append({"file": rel, "num_samples": len(self.buffer), "sha256": _sha256(self.root / rel)})
+        self.buffer = []
+
+
+def _build_into(tmp: Path, options: dict[str, Any], aug: AugmentConfig, cfg: FeatureConfig,
+                progress: Progress | None) -> dict[str, Any]:
+    (tmp / CHUNK_DIR).mkdir(parents=True)
+    samples: list[dict[str, Any]] = []
+    chunks: list[dict[str, Any]] = []
+    reports: list[AugmentationReport] = []
+    inputs = options["inputs"]
+    for i, rec in enumerate(inputs):
+        log = get_loader(rec["format"]).load_recording(Path(rec["path"]))
+        specs, report = plan_samples(log, aug)
+        reports.append(report)
+        writer = _ChunkWriter(tmp, i, options["chunk_size"])
+        source, name = log.metadata.source, log.metadata.recording
+        for spec in specs:
+            scn = recenter(log, spec, aug)
+            k, row = writer.add(features_from_scenario(scn, spec.subject_id, spec.step, scn.route, cfg))
+            samples.append({"id": f"{source}:{name}:{spec.subject_id}:{spec.step}", "source": source,
+                            "recording": name, "subject_id": spec.subject_id, "step": spec.step,
+                            "time_s": round(float(log.timestamps[spec.step]), 3), "augmented": spec.augmented,
+                            "behaviours": list(spec.behaviours), "distance_m": round(spec.distance_m, 3),
+                            "chunk": len(chunks) + k, "row": row})
+        writer.flush()
+        chunks += [{**c, "source": source, "recording": name} for c in writer.chunks]
+        if progress is not None:
+            progress(i + 1, len(inputs), f"{source}:{name}")
+    splits, notes = split_recordings([(c["source"], c["recording"]) for c in chunks])
+    for c in chunks:
+        c["split"] = splits[(c["source"], c["recording"])]
+    for s in samples:
+        s["split"] = splits[(s["source"], s["recording"])]
+    (tmp / INDEX).write_text(json.dumps(samples))
+    report = combine(reports, aug.mode, aug.radius_m)
+    return {
+        "schema_version": SCHEMA_VERSION, "num_samples": len(samples),
+        "per_source": dict(sorted(Counter(s["source"] for s in samples).items())),
+        "per_behaviour": {b: sum(b in s["behaviours"] for s in samples if s["augmented"]) for b in BEHAVIOURS},
+        "per_split": {sp: sum(s["split"] == sp for s in samples) for sp in SPLITS},
+        "per_split_source": {sp: dict(sorted(Counter(s["source"] for s in samples if s["split"] == sp).items()))
+                             for sp in SPLITS},
+        "original": report.original, "augmented": report.added,
+        "split": {"rule": SPLIT_RULE, "notes": notes,
+                  "recordings": {sp: sorted(f"{a}:{b}" for (a, b), v in splits.items() if v == sp) for sp in SPLITS}},
+        "augmentation_report": asdict(report), "options": options, "chunks": chunks,
+        "index_sha256": _sha256(tmp / INDEX),
+    }
+
+
+def _replace_dir(tmp: Path, out: Path) -> None:
+    """Move the finished ``tmp`` into place as ``out`` (the old cache is removed only after)."""
+    if out.exists():
+        old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+        out.rename(old)
+        tmp.rename(out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        tmp.rename(out)
+
+
+def build_dataset(paths: Sequence[Path | str], out_dir: Path | str, augment: str = "none", radius: float = 50.0,
+                  fmt: str | None = None, seed: int = 0, sample_every: int = 10, cfg: FeatureConfig = FeatureConfig(),
+                  chunk_size: int = 256, progress: Progress | None = None,
+                  log: Callable[[str], None] | None = None) -> Manifest:
+    """Build (or reuse, when usable) the cache of every planning sample under ``paths``.
+
+    ``augment`` is the mode (none / interaction / random), ``radius`` the screening radius in metres,
+    ``sample_every`` the steps between sample times. ``progress(done, total, recording)`` is called
+    after each recording; ``log`` receives one line on reuse or on why a cache is rebuilt.
+    """
+    out = Path(out_dir)
+    aug = AugmentConfig(mode=cast(Mode, augment), radius_m=float(radius), seed=seed, sample_every=sample_every).check()
+    if chunk_size < 1:
+        raise DataError(out, "chunk_size", chunk_size, "must be >= 1")
+    options = dataset_options([Path(p) for p in paths], aug, cfg, fmt, chunk_size)
+    if out.exists() and not (out / MANIFEST).exists() and (not out.is_dir() or any(out.iterdir())):
+        raise DataError(out, "-o", str(out), "exists and is not a dataset cache; refusing to replace it")
+    problem = cache_problem(out, options) if out.exists() else "no cache yet"
+    if problem is None:
+        if log is not None:
+            log(f"reusing the cache in {out} (options and checksums match)")
+        return open_manifest(out, verify=False)
+    if log is not None and out.exists():
+        log(f"rebuilding {out}: {problem}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        data = _build_into(tmp, options, aug, cfg, progress)
+        (tmp / MANIFEST).write_text(json.dumps(data, indent=1))
+        _replace_dir(tmp, out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return _manifest(out, data)
+
+
+# ------------------------------------------------------------------ reading
+
+class CachedDataset(Dataset[PlanningFeatures]):
+    """One split of a cache as a Dataset of ``PlanningFeatures`` (use ``collate`` as collate_fn).
+
+    Opening checks the schema version, the feature config (when ``cfg`` is given) and the sha256
+    of the index and of the split's chunks; any mismatch raises DataError asking for a rebuild.
+    Chunks are decoded whole and kept in an LRU of ``cache_chunks`` entries.
+    """
+
+    def __init__(self, root: Path | str, split: str = "train", cfg: FeatureConfig | None = None,
+                 cache_chunks: int = 8) -> None:
+        if split not in SPLITS:
+            raise DataError(root, "split", split, f"use one of {', '.join(SPLITS)}")
+        self.root = Path(root)
+        data = _read_manifest(self.root)
+        if cfg is not None and data["options"].get("features") != json.loads(json.dumps(asdict(cfg))):
+            raise DataError(self.root / MANIFEST, "options.features", data["options"].get("features"),
+                            f"the cache was built with another feature config (stale); {REBUILD}")
+        self.cfg = FeatureConfig(**data["options"]["features"])
+        _verify(self.root, data, split)
+        self.manifest = _manifest(self.root, data)
+        self._chunk_info: list[dict[str, Any]] = list(data["chunks"])
+        self.samples = [s for s in json.loads((self.root / INDEX).read_text()) if s["split"] == split]
+        self.split = split
+        self._chunks: OrderedDict[int, dict[str, NDArray[Any]]] = OrderedDict()
+        self._capacity = max(1, cache_chunks)
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def _chunk(self, k: int) -> dict[str, NDArray[Any]]:
+        if k in self._chunks:
+            self._chunks.move_to_end(k)
+            return self._chunks[k]
+        info = self._chunk_info[k]
+        path = self.root / info["file"]
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                arrays = {name: z[name] for name in _FIELDS}
+        except (OSError, KeyError, ValueError) as exc:
+            raise DataError(path, "chunk", info["file"], f"unreadable ({exc}); {REBUILD}") from exc
+        if any(len(a) != info["num_samples"] for a in arrays.values()):
+            raise DataError(path, "num_samples", info["num_samples"], f"chunk length mismatch; {REBUILD}")
+        PlanningFeatures(**{k2: v[0] for k2, v in arrays.items()}).validate(self.cfg)
+        for a in arrays.values():  # samples are views into the cached chunk: keep them immutable
+            a.flags.writeable = False
+        self._chunks[k] = arrays
+        if len(self._chunks) > self._capacity:
+            self._chunks.popitem(last=False)
+        return arrays
+
+    def __getitem__(self, i: int) -> PlanningFeatures:
+        s = self.samples[i]
+        arrays = self._chunk(int(s["chunk"]))
+        row = int(s["row"])
+        return PlanningFeatures(**{name: arrays[name][row, ...] for name in _FIELDS})
+
+    def chunk_of(self, i: int) -> int:
+        return int(self.samples[i]["chunk"])
+
+
+class ChunkShuffleSampler(Sampler[int]):
+    """Shuffled order that visits one chunk at a time (random chunk order, random order inside),
+    so a shuffled epoch decodes every chunk once instead of once per sample."""
+
+    def __init__(self, dataset: CachedDataset, seed: int = 0) -> None:
+        self.dataset, self.seed, self.epoch = dataset, seed, 0
+        groups: dict[int, list[int]] = {}
+        for i in range(len(dataset)):
+            groups.setdefault(dataset.chunk_of(i), []).append(i)
+        self.groups = list(groups.values())
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __iter__(self) -> Iterator[int]:
+        rng = np.random.default_rng([self.seed, self.epoch])
+        self.epoch += 1
+        for g in rng.permutation(len(self.groups)):
+            yield from (self.groups[int(g)][int(j)] for j in rng.permutation(len(self.groups[int(g)])))
+
+
+def make_loader(dataset: CachedDataset, batch_size: int = 32, shuffle: bool = True, seed: int = 0,
+                num_workers: int = 0) -> DataLoader[PlanningFeatures]:
+    """A DataLoader yielding ``PlanningBatch`` (chunk-wise shuffling when ``shuffle``)."""
+    sampler = ChunkShuffleSampler(dataset, seed) if shuffle else None
+    return DataLoader(dataset, batch_size=batch_size, sampler=sampler, collate_fn=collate, num_workers=num_workers)
+
+
+__all__ = ["CachedDataset", "ChunkShuffleSampler", "Manifest", "PlanningBatch", "build_dataset", "cache_problem",
+           "make_loader", "open_manifest", "split_recordings"]

@@ -1,0 +1,223 @@
+"""The feature cache: manifest, split by recording, reuse, corruption and staleness, atomic writes."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import shutil
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import diffplan.features.dataset as ds
+from diffplan.errors import DataError
+from diffplan.features.batch import FeatureConfig, PlanningBatch, PlanningFeatures
+from diffplan.features.builder import features_from_scenario
+from diffplan.features.dataset import CachedDataset, ChunkShuffleSampler, build_dataset, make_loader, split_recordings
+from diffplan.scenario.augmentation import SampleSpec, recenter
+from diffplan.scenario.loaders import get_loader
+from tests.features.hand_scenes import log_of, straight, tracks, write_sumo_recording
+
+NAMES = ["rec_a", "rec_b", "rec_c", "rec_d", "rec_e"]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("logs")
+    for k, name in enumerate(NAMES):
+        rows = [straight(0, 0, 8.0 + k), straight(20, 3.5, 9.0), straight(-10, 3.5, 14.0)]
+        write_sumo_recording(log_of(tracks(rows)), root, name)
+    return root
+
+
+@pytest.fixture(scope="module")
+def cache(data_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("cache") / "ds"
+    build_dataset([data_dir], out, augment="interaction", radius=50.0, chunk_size=3)
+    return out
+
+
+def fresh_copy(cache: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "ds"
+    shutil.copytree(cache, dst)
+    return dst
+
+
+# ------------------------------------------------------------------ split
+
+def test_split_rule() -> None:
+    recs = [("a", f"r{i}") for i in (8, 3, 0, 5, 1, 7, 2, 6, 4)] + [("b", "x"), ("b", "y"), ("c", "only")]
+    recs += [("d", n) for n in ("p", "q", "r")]
+    splits, notes = split_recordings(recs)
+    assert {r for (s, r), v in splits.items() if s == "a" and v == "val"} == {"r3", "r7"}  # sorted index 3, 7
+    assert splits[("b", "y")] == "val" and splits[("b", "x")] == "train"
+    assert splits[("d", "r")] == "val" and splits[("d", "p")] == splits[("d", "q")] == "train"
+    assert splits[("c", "only")] == "train" and len(notes) == 1 and "single recording" in notes[0]
+
+
+def test_manifest_counts_and_no_recording_on_both_sides(cache: Path) -> None:
+    manifest = json.loads((cache / "manifest.json").read_text())
+    index = json.loads((cache / "samples.json").read_text())
+    assert manifest["schema_version"] == ds.SCHEMA_VERSION and manifest["num_samples"] == len(index) > 0
+    assert manifest["per_source"] == {"sumo": len(index)}
+    assert manifest["per_split"]["val"] == sum(s["split"] == "val" for s in index) > 0
+    assert manifest["split"]["recordings"]["val"] == ["sumo:rec_d"]  # sorted index 3 of 5
+    assert manifest["options"]["augment"] == "interaction" and manifest["options"]["radius_m"] == 50.0
+    assert manifest["original"] == 8 * len(NAMES)  # one designated ego per sample time (8 per 17.1 s log)
+    assert manifest["augmented"] == sum(s["augmented"] for s in index)
+    assert manifest["per_behaviour"]["high_speed"] == sum("high_speed" in s["behaviours"] for s in index)
+    sides: dict[str, set[str]] = {}
+    for s in index:
+        sides.setdefault(s["recording"], set()).add(s["split"])
+    assert all(len(v) == 1 for v in sides.values()) and set(sides) == set(NAMES)
+    for c in manifest["chunks"]:  # every chunk holds one recording, on that recording's side
+        members = [s for s in index if manifest["chunks"][s["chunk"]] is c]
+        assert {s["recording"] for s in members} == {c["recording"]} and {s["split"] for s in members} == {c["split"]}
+        assert len(members) == c["num_samples"] <= 3
+    assert len({s["id"] for s in index}) == len(index)
+
+
+# ------------------------------------------------------------------ reading
+
+def test_cached_samples_equal_freshly_built_features(cache: Path, data_dir: Path) -> None:
+    train = CachedDataset(cache, "train")
+    val = CachedDataset(cache, "val")
+    assert len(train) + len(val) == json.loads((cache / "manifest.json").read_text())["num_samples"]
+    for dset in (train, val):
+        for i in (0, len(dset) - 1):
+            meta = dset.samples[i]
+            log = get_loader("sumo").load_recording(data_dir / meta["recording"])
+            scn = recenter(log, SampleSpec(meta["subject_id"], meta["step"], meta["augmented"]))
+            want = features_from_scenario(scn, meta["subject_id"], meta["step"], scn.route)
+            got = dset[i]
+            for f in fields(PlanningFeatures):
+                np.testing.assert_array_equal(getattr(got, f.name), getattr(want, f.name), err_msg=f.name)
+
+
+def test_loader_and_chunk_sampler(cache: Path) -> None:
+    train = CachedDataset(cache, "train", cfg=FeatureConfig(), cache_chunks=2)
+    order = list(ChunkShuffleSampler(train, seed=1))
+    assert sorted(order) == list(range(len(train)))
+    chunks = [train.chunk_of(i) for i in order]
+    assert sum(a != b for a, b in itertools.pairwise(chunks)) == len(set(chunks)) - 1  # one visit per chunk
+    assert list(ChunkShuffleSampler(train, seed=1)) == order
+    batches = list(make_loader(train, batch_size=4, shuffle=True))
+    assert all(isinstance(b, PlanningBatch) for b in batches)
+    assert sum(b.batch_size for b in batches) == len(train)
+    assert tuple(batches[0].agent_history.shape[1:]) == (20, 21, 7)
+
+
+# ------------------------------------------------------------------ reuse, corruption, staleness
+
+def test_reuse_when_nothing_changed(cache: Path, data_dir: Path) -> None:
+    chunk = cache / json.loads((cache / "manifest.json").read_text())["chunks"][0]["file"]
+    before = chunk.stat().st_mtime_ns
+    lines: list[str] = []
+    m = build_dataset([data_dir], cache, augment="interaction", radius=50.0, chunk_size=3, log=lines.append)
+    assert lines and lines[0].startswith("reusing") and chunk.stat().st_mtime_ns == before
+    assert m.num_samples == json.loads((cache / "manifest.json").read_text())["num_samples"]
+
+
+def test_corrupted_chunk_is_refused_then_rebuilt(cache: Path, data_dir: Path, tmp_path: Path) -> None:
+    out = fresh_copy(cache, tmp_path)
+    chunk = out / json.loads((out / "manifest.json").read_text())["chunks"][0]["file"]
+    raw = bytearray(chunk.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    chunk.write_bytes(bytes(raw))
+    with pytest.raises(DataError, match="rebuild"):
+        CachedDataset(out, "train")
+    lines: list[str] = []
+    build_dataset([data_dir], out, augment="interaction", radius=50.0, chunk_size=3, log=lines.append)
+    assert lines and "rebuilding" in lines[0] and "checksum" in lines[0]
+    assert len(CachedDataset(out, "train")) == len(CachedDataset(cache, "train"))
+
+
+def test_missing_or_edited_index_is_refused(cache: Path, tmp_path: Path) -> None:
+    out = fresh_copy(cache, tmp_path)
+    index = json.loads((out / "samples.json").read_text())
+    index[0]["row"] = 2
+    (out / "samples.json").write_text(json.dumps(index))
+    with pytest.raises(DataError, match="index"):
+        CachedDataset(out, "val")
+    (out / "samples.json").unlink()
+    with pytest.raises(DataError, match="index"):
+        CachedDataset(out, "val")
+
+
+def test_stale_schema_config_or_options(cache: Path, data_dir: Path, tmp_path: Path) -> None:
+    out = fresh_copy(cache, tmp_path)
+    with pytest.raises(DataError, match="feature config"):
+        CachedDataset(out, "train", cfg=FeatureConfig(num_agents=8))
+    lines: list[str] = []
+    m = build_dataset([data_dir], out, augment="interaction", radius=20.0, chunk_size=3, log=lines.append)
+    assert "other options" in lines[0] and "radius_m" in lines[0] and m.options["radius_m"] == 20.0
+    manifest = json.loads((out / "manifest.json").read_text())
+    manifest["schema_version"] = ds.SCHEMA_VERSION + 1
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="schema"):
+        CachedDataset(out, "train")
+    assert ds.cache_problem(out, m.options) is not None
+    (out / "manifest.json").write_text("{not json")
+    with pytest.raises(DataError, match="unreadable"):
+        CachedDataset(out, "train")
+
+
+def test_a_crash_leaves_no_half_cache(data_dir: Path, cache: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                      ) -> None:
+    calls = {"n": 0}
+    real = ds.features_from_scenario
+
+    def flaky(*args: object, **kw: object) -> PlanningFeatures:
+        calls["n"] += 1
+        if calls["n"] > 10:
+            raise RuntimeError("simulated crash")
+        return real(*args, **kw)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ds, "features_from_scenario", flaky)
+    new = tmp_path / "new"
+    with pytest.raises(RuntimeError):
+        build_dataset([data_dir], new, augment="none")
+    assert not new.exists()
+    old = fresh_copy(cache, tmp_path)
+    before = (old / "manifest.json").read_text()
+    calls["n"] = 0
+    with pytest.raises(RuntimeError):
+        build_dataset([data_dir], old, augment="random", radius=50.0, chunk_size=3)
+    assert (old / "manifest.json").read_text() == before and len(CachedDataset(old, "train")) > 0
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp or old folders left
+
+
+def test_bad_inputs(data_dir: Path, cache: Path, tmp_path: Path) -> None:
+    precious = tmp_path / "mine"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep me")
+    with pytest.raises(DataError, match="not a dataset cache"):
+        build_dataset([data_dir], precious)
+    assert (precious / "notes.txt").exists()
+    with pytest.raises(DataError, match="no recordings"):
+        build_dataset([precious], tmp_path / "x", fmt="sumo")
+    with pytest.raises(DataError, match="augment"):
+        build_dataset([data_dir], tmp_path / "y", augment="everything")
+    with pytest.raises(DataError, match="radius"):
+        build_dataset([data_dir], tmp_path / "y", radius=0.0)
+    with pytest.raises(DataError, match="split"):
+        CachedDataset(cache, "test")
+    with pytest.raises(DataError, match="no dataset cache"):
+        CachedDataset(tmp_path / "nowhere", "train")
+
+
+def test_cli_build_prints_the_report(data_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from diffplan.cli import main
+
+    out = tmp_path / "cli"
+    rc = main(["dataset", "build", "--data", str(data_dir), "--augment", "random", "--radius", "40", "--seed", "2",
+               "--sample-every", "20", "-o", str(out)])
+    text = capsys.readouterr().out
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert rc == 0 and manifest["options"]["augment"] == "random" and manifest["options"]["sample_every"] == 20
+    assert manifest["original"] == 4 * len(NAMES)  # sample steps 20, 40, 60, 80
+    assert "samples in" in text and "val recordings: sumo:rec_d" in text and "low_ttc" in text
+    assert main(["dataset", "build", "--data", str(tmp_path / "missing"), "-o", str(tmp_path / "z")]) == 2
+    assert "does not exist" in capsys.readouterr().err
