@@ -94,7 +94,10 @@ class IDMPlanner(Planner):
         poses[:, 0] -= d * np.cos(poses[:, 2])
         poses[:, 1] -= d * np.sin(poses[:, 2])
         speeds_out = np.gradient(s_fine, DT)
-        return Trajectory(poses=poses, speeds=speeds_out)
+        # like nuPlan's, the plan starts at the ego projected onto the path (rear axle)
+        start = path.pose_at(np.clip(np.array([samples[0]]), 0.0, path.length))[0]
+        start[:2] -= d * np.array([np.cos(start[2]), np.sin(start[2])])
+        return Trajectory(poses=poses, speeds=speeds_out, start_pose=start)
 
     def _occupancy(self, inp: PlannerInput, center: NDArray[np.float64], path: Centerline
                    ) -> tuple[list[shapely.Polygon], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:

@@ -57,11 +57,14 @@ class PlannerInput:
 @dataclass(frozen=True, eq=False)
 class Trajectory:
     """Planned rear-axle poses (K, 3) = (x, y, heading) in the world frame at t = dt, 2 dt, ... K dt
-    after now (the tracker prepends the current pose), with optional speeds (K,)."""
+    after now, with optional speeds (K,). ``start_pose`` (3,) is the plan's pose at t = 0; without
+    it the tracker takes the ego's current pose. A planner whose plan starts elsewhere (nuPlan's IDM
+    planner starts on the route centreline) gives it, so the tracker sees the lateral offset."""
 
     poses: NDArray[np.float64]
     speeds: NDArray[np.float64] | None = None
     dt: float = DT
+    start_pose: NDArray[np.float64] | None = None
 
     def validate(self) -> Trajectory:
         p = np.asarray(self.poses)
@@ -71,6 +74,9 @@ class Trajectory:
             raise PlannerError(f"trajectory has {len(p)} poses, needs >= {MIN_TRAJECTORY_STEPS}")
         if not np.isfinite(p).all():
             raise PlannerError("trajectory has non-finite poses")
+        sp = self.start_pose
+        if sp is not None and (np.shape(sp) != (3,) or not np.isfinite(sp).all()):
+            raise PlannerError("trajectory start_pose must be 3 finite numbers")
         return self
 
 

@@ -124,14 +124,13 @@ def lqr_control(state: BicycleState, ref: ReferenceProfile, index: int, vehicle:
                 cfg: LQRConfig = LQRConfig()) -> tuple[FloatArray, FloatArray]:
     """(acceleration, steering rate) commands (B,) tracking ``ref`` from its step ``index``."""
     dt, n = cfg.discretization_time, cfg.tracking_horizon
-    times = np.arange(ref.velocity.shape[1]) * dt
     t0 = index * dt
     ref_pose = ref.poses[:, min(index, ref.poses.shape[1] - 1)]
     ex, ey = state.x - ref_pose[:, 0], state.y - ref_pose[:, 1]
     lateral = -ex * np.sin(ref_pose[:, 2]) + ey * np.cos(ref_pose[:, 2])
     heading_err = wrap_angle(state.heading - ref_pose[:, 2])
-    v_ref = np.array([np.interp(t0 + n * dt, times, v) for v in ref.velocity])
-    kappa = np.stack([np.interp(t0 + np.arange(n) * dt, times, c) for c in ref.curvature])
+    v_ref = _interp_rows(np.array([t0 + n * dt]), dt, ref.velocity)[:, 0]
+    kappa = _interp_rows(t0 + np.arange(n) * dt, dt, ref.curvature)
     stop = (v_ref <= cfg.stopping_velocity) & (state.v <= cfg.stopping_velocity)
     # longitudinal one-step LQR: v_N = v_0 + (N dt) a
     b_lon = n * dt
@@ -145,28 +144,45 @@ def lqr_control(state: BicycleState, ref: ReferenceProfile, index: int, vehicle:
 
 
 def _lateral_lqr(x0: FloatArray, vel: FloatArray, kappa: FloatArray, wheelbase: float, cfg: LQRConfig) -> FloatArray:
-    """Constant steering rate over the horizon minimising the final lateral state (batched)."""
+    """Constant steering rate over the horizon minimising the final lateral state (batched).
+
+    nuPlan composes x_N = A x_0 + B u + g from the per-step matrices M_k = [[1, c, 0], [0, 1, d],
+    [0, 0, 1]] (c = v_k dt, d = c / L). M_k and the running A stay upper unitriangular, so the
+    products reduce to a few scalar updates per step (same numbers, no 3x3 matrix products)."""
     dt = cfg.discretization_time
-    bsz = len(x0)
-    a = np.broadcast_to(np.eye(3), (bsz, 3, 3)).copy()
-    b = np.zeros((bsz, 3))
-    g = np.zeros((bsz, 3))
-    inp = np.array([0.0, 0.0, dt])
+    zeros = np.zeros(len(x0))
+    a01, a02, a12 = zeros.copy(), zeros.copy(), zeros.copy()
+    b0, b1, b2 = zeros.copy(), zeros.copy(), zeros.copy()
+    g0, g1 = zeros.copy(), zeros.copy()
     for k in range(vel.shape[1]):
-        m = np.broadcast_to(np.eye(3), (bsz, 3, 3)).copy()
-        m[:, 0, 1] = vel[:, k] * dt
-        m[:, 1, 2] = vel[:, k] * dt / wheelbase
-        aff = np.zeros((bsz, 3))
-        aff[:, 1] = -vel[:, k] * kappa[:, k] * dt
-        a = m @ a
-        b = np.einsum("bij,bj->bi", m, b) + inp
-        g = np.einsum("bij,bj->bi", m, g) + aff
-    err = np.einsum("bij,bj->bi", a, x0) + g
-    err[:, 1] = wrap_angle(err[:, 1])
-    err[:, 2] = wrap_angle(err[:, 2])
-    q = np.asarray(cfg.q_lateral)
-    btqb = np.einsum("bi,i,bi->b", b, q, b)
-    return -np.einsum("bi,i,bi->b", b, q, err) / (btqb + cfg.r_lateral)
+        c = vel[:, k] * dt
+        d = c / wheelbase
+        a02 = a02 + c * a12
+        a01 = a01 + c
+        a12 = a12 + d
+        b0 = b0 + c * b1
+        b1 = b1 + d * b2
+        b2 = b2 + dt
+        g0 = g0 + c * g1
+        g1 = g1 - vel[:, k] * kappa[:, k] * dt
+    e0 = x0[:, 0] + a01 * x0[:, 1] + a02 * x0[:, 2] + g0
+    e1 = wrap_angle(x0[:, 1] + a12 * x0[:, 2] + g1)
+    e2 = wrap_angle(x0[:, 2])
+    q0, q1, q2 = cfg.q_lateral
+    btqe = q0 * b0 * e0 + q1 * b1 * e1 + q2 * b2 * e2
+    btqb = q0 * b0 * b0 + q1 * b1 * b1 + q2 * b2 * b2
+    return np.asarray(-btqe / (btqb + cfg.r_lateral), dtype=np.float64)
+
+
+def _interp_rows(tq: FloatArray, dt: float, values: FloatArray) -> FloatArray:
+    """np.interp of each row of ``values`` (B, K), sampled at 0, dt, ..., at times ``tq`` (Q,)."""
+    k = values.shape[1]
+    if k == 1:
+        return np.repeat(values, len(tq), axis=1)
+    pos = np.clip(tq / dt, 0.0, k - 1)
+    i = np.minimum(pos.astype(np.intp), k - 2)
+    w = pos - i
+    return np.asarray(values[:, i] * (1.0 - w) + values[:, i + 1] * w, dtype=np.float64)
 
 
 def propagate(state: BicycleState, accel_cmd: FloatArray, steer_rate_cmd: FloatArray, dt: float,

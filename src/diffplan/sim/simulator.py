@@ -98,7 +98,9 @@ class SimWorld:
                                steering_rate=np.zeros(1), yaw_rate=np.array([yaw_rate]),
                                yaw_accel=(np.array([yaw_rate]) - e.yaw_rate) / DT)
         else:
-            poses = np.concatenate([np.stack([e.x, e.y, e.heading], axis=-1), trajectory.poses])[None]
+            start = np.stack([e.x, e.y, e.heading], axis=-1) if trajectory.start_pose is None else \
+                np.asarray(trajectory.start_pose, dtype=np.float64)[None]
+            poses = np.concatenate([start, trajectory.poses])[None]
             ego = track_step(e, poses, v, DT, self.cfg.lqr, self.cfg.bicycle)
         reactive = state.reactive
         if self.reactive is not None and reactive is not None:
