@@ -130,7 +130,7 @@ def lqr_control(state: BicycleState, ref: ReferenceProfile, index: int, vehicle:
     lateral = -ex * np.sin(ref_pose[:, 2]) + ey * np.cos(ref_pose[:, 2])
     heading_err = wrap_angle(state.heading - ref_pose[:, 2])
     v_ref = _interp_rows(np.array([t0 + n * dt]), dt, ref.velocity)[:, 0]
-    kappa = _interp_rows(t0 + np.arange(n) * dt, dt, ref.curvature)
+    kappa = _interp_rows(np.asarray(t0 + np.arange(n) * dt, dtype=np.float64), dt, ref.curvature)
     stop = (v_ref <= cfg.stopping_velocity) & (state.v <= cfg.stopping_velocity)
     # longitudinal one-step LQR: v_N = v_0 + (N dt) a
     b_lon = n * dt
