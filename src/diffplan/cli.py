@@ -66,12 +66,92 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func="diffplan.commands.evaluate:split_cmd")
 
 
+def _train_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the learned planner on a feature cache")
+    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
+    p.add_argument("--data", type=Path, required=True, help="feature cache from `diffplan dataset build`")
+    p.add_argument("-o", "--output", type=Path, required=True, help="run directory")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
+    p.add_argument("--checkpoint-every", type=int, help="optimizer steps between resumable checkpoints")
+    p.add_argument("--devices", type=int, default=1, help="> 1 trains with DDP")
+    p.add_argument("--accelerator", choices=("cpu", "gpu", "auto"), default="auto")
+    p.add_argument("--resume", action="store_true", help="continue the run in -o from its last checkpoint")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any model/training setting (repeatable)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (logs only)")
+    p.set_defaults(func="diffplan.commands.train:train_cmd")
+
+
+def _dataset_parser(sub: argparse._SubParsersAction) -> None:
+    ds = sub.add_parser("dataset", help="the cached training dataset (features + augmentation)")
+    dsub = ds.add_subparsers(dest="dataset_cmd", required=True)
+    p = dsub.add_parser("build", help="build (or reuse) the feature cache of every planning sample")
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset roots, recordings or files")
+    p.add_argument("--augment", choices=("none", "interaction", "random"), default="none",
+                   help="surrounding-agent-centric augmentation mode")
+    p.add_argument("--radius", type=float, default=50.0, help="screening radius around the ego, metres")
+    p.add_argument("--format", dest="fmt", help="override source detection")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random selection mode")
+    p.add_argument("--sample-every", type=int, default=10, help="steps (0.1 s) between sample times")
+    p.add_argument("-o", "--output", type=Path, required=True)
+    p.set_defaults(func="diffplan.commands.dataset:build_cmd")
+
+
+def _sil_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sil", help="software in the loop: world and planner nodes as processes over Cyclone DDS")
+    p.add_argument("--data", nargs="+", required=True, help="dataset roots, recordings or scenario archives")
+    p.add_argument("--scenario", nargs="+", required=True, help="scenario ids (see `diffplan data inspect`)")
+    p.add_argument("--planner", default="pdm-closed", help="log-replay, idm, pdm-closed, learned, remote")
+    p.add_argument("--checkpoint", default=None, help="run directory or checkpoint of a learned planner")
+    p.add_argument("--option", action="append", help="planner option KEY=VALUE (repeatable)")
+    p.add_argument("--seconds", type=float, default=15.0, help="simulated seconds per scenario (real time)")
+    p.add_argument("--namespace", default=None, help="topic namespace (default: a fresh private one; '' for none)")
+    p.add_argument("--domain", type=int, default=0, help="DDS domain id")
+    p.add_argument("--animate", default=None, help="scenario id to animate (default: the first)")
+    p.add_argument("--no-respawn", action="store_true", help="do not restart a planner node that dies")
+    p.add_argument("--format", dest="fmt")
+    p.add_argument("-o", "--output", type=Path, default=None, help="output folder (default: ./sil-<time>)")
+    p.set_defaults(func="diffplan.commands.sil:sil_cmd")
+
+
+def _llm_parser(sub: argparse._SubParsersAction) -> None:
+    llm = sub.add_parser("llm", help="the LLM semantic branch: alignment training and the F_sem cache")
+    lsub = llm.add_subparsers(dest="llm_cmd", required=True)
+    p = lsub.add_parser("train", help="stage 1: align the LLM and its scene encoder on a feature cache")
+    p.add_argument("--data", type=Path, required=True, help="feature cache from `diffplan dataset build`")
+    p.add_argument("-o", "--output", type=Path, required=True, help="LLM run directory (must not exist)")
+    p.add_argument("--preset", choices=("small", "llama-100m", "llama-1b"), default="small",
+                   help="LLaMA-architecture config trained from random weights (all of them)")
+    p.add_argument("--llm", type=Path, default=None,
+                   help="a LOCAL Hugging Face LLaMA checkpoint directory instead: LoRA fine-tuning, no hub access")
+    p.add_argument("--llm-dtype", choices=("float16", "bfloat16", "float32"), default="float16",
+                   help="precision of the local checkpoint's weights")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
+    p.add_argument("--seed", type=int)
+    p.set_defaults(func="diffplan.commands.llm:train_cmd")
+    p = lsub.add_parser("cache", help="F_sem of every sample by the frozen LLM, stored next to the dataset")
+    p.add_argument("--data", type=Path, required=True, help="the feature cache the LLM was trained on")
+    p.add_argument("--llm", type=Path, required=True, help="LLM run directory from `diffplan llm train`")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.set_defaults(func="diffplan.commands.llm:cache_cmd")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="diffplan", description=__doc__)
     parser.add_argument("--debug", action="store_true", help="show tracebacks for input errors")
     sub = parser.add_subparsers(dest="command", required=True)
     _data_parser(sub)
     _evaluate_parser(sub)
+    _dataset_parser(sub)
+    _train_parser(sub)
+    _sil_parser(sub)
+    _llm_parser(sub)
     return parser
 
 

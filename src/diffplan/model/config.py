@@ -1,0 +1,142 @@
+"""``PlannerModelConfig``: every size and switch of the PLUTO-style planner, with two presets.
+
+``tiny`` trains on two CPU cores in minutes; ``paper`` has PLUTO's sizes (SPEC §6). The config
+round-trips through JSON (it is stored next to every checkpoint) and nests the ``FeatureConfig``
+the model was trained with, so a planner rebuilds exactly the features its weights expect.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+from diffplan.errors import DataError
+from diffplan.features.batch import FeatureConfig
+
+
+@dataclass(frozen=True)
+class PlannerModelConfig:
+    dim: int = 128  # D, width of every token
+    encoder_layers: int = 4
+    decoder_layers: int = 4
+    heads: int = 4
+    num_modes: int = 12  # M, learnable longitudinal queries
+    mlp_ratio: int = 4
+    drop_path: float = 0.2  # stochastic depth, linearly increasing over the encoder layers
+    dropout: float = 0.1
+    fourier_bands: int = 64  # frequencies per input of the Fourier positional embedding
+    ego_state_dropout: float = 0.75  # train-time prob. of hiding the ego's kinematic state (PlanTF/PLUTO)
+    agent_types: int = 4  # AgentType codes
+    lane_kinds: int = 4  # LaneKind codes
+    light_states: int = 4  # LightState codes
+    position_scale: float = 10.0  # metres per unit of the position heads' raw output
+    speed_scale: float = 5.0  # m/s per unit of the speed head's raw output
+    semantic_dim: int = 0  # D_sem of the LLM feature F_sem; 0 = no semantic branch (its modules are absent)
+    semantic_gate: bool = True  # Eq. 10 gate g^l (False = M3*: plain addition)
+    semantic_gate_per_head: bool = False  # one gate per head instead of one per layer
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+
+    def __post_init__(self) -> None:
+        checks = {
+            "dim": self.dim > 0 and self.dim % self.heads == 0,
+            "heads": self.heads > 0,
+            "encoder_layers": self.encoder_layers >= 1,
+            "decoder_layers": self.decoder_layers >= 1,
+            "num_modes": self.num_modes >= 1,
+            "mlp_ratio": self.mlp_ratio >= 1,
+            "drop_path": 0.0 <= self.drop_path < 1.0,
+            "dropout": 0.0 <= self.dropout < 1.0,
+            "fourier_bands": self.fourier_bands >= 1,
+            "ego_state_dropout": 0.0 <= self.ego_state_dropout <= 1.0,
+            "semantic_dim": self.semantic_dim >= 0,
+            "position_scale": self.position_scale > 0,
+            "speed_scale": self.speed_scale > 0,
+        }
+        for name, ok in checks.items():
+            if not ok:
+                raise DataError("PlannerModelConfig", name, getattr(self, name), "out of range "
+                                "(dim must be a positive multiple of heads, rates in [0, 1))")
+
+    @property
+    def ref_length(self) -> float:
+        """Arc length covered by a reference line (S points at the feature spacing)."""
+        return self.features.ref_points * self.features.ref_spacing
+
+    @property
+    def mode_bin(self) -> float:
+        """Arc-length width of one longitudinal mode (PLUTO: 120 m / 12 = 10 m)."""
+        return self.ref_length / self.num_modes
+
+    @property
+    def head_dim(self) -> int:
+        return self.dim // self.heads
+
+    def with_overrides(self, overrides: dict[str, Any], source: str = "overrides") -> PlannerModelConfig:
+        """A copy with some fields replaced (``features.<name>`` reaches the nested config)."""
+        merged = self.to_dict()
+        for key, value in overrides.items():
+            if key.startswith("features."):
+                merged["features"][key.split(".", 1)[1]] = value
+            else:
+                merged[key] = value
+        return PlannerModelConfig.from_dict(merged, source)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @staticmethod
+    def from_dict(data: dict[str, Any], source: str = "config") -> PlannerModelConfig:
+        """Strict: unknown keys and wrongly typed values raise ``DataError`` naming ``source``."""
+        if not isinstance(data, dict):
+            raise DataError(source, "<root>", type(data).__name__, "a model config must be a JSON object")
+        kwargs = _typed_fields(PlannerModelConfig, {k: v for k, v in data.items() if k != "features"}, source)
+        feat = data.get("features", {})
+        if not isinstance(feat, dict):
+            raise DataError(source, "features", feat, "must be a JSON object")
+        kwargs["features"] = FeatureConfig(**_typed_fields(FeatureConfig, feat, source, prefix="features."))
+        return PlannerModelConfig(**kwargs)
+
+    @staticmethod
+    def from_json(text: str, source: str = "config") -> PlannerModelConfig:
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise DataError(source, "<json>", text[:40], f"not valid JSON: {exc}") from exc
+        return PlannerModelConfig.from_dict(data, source)
+
+
+def _typed_fields(cls: type, data: dict[str, Any], source: str, prefix: str = "") -> dict[str, Any]:
+    """Check keys against the dataclass fields and coerce ints/floats/bools to their declared type."""
+    declared = {f.name: f for f in fields(cls) if f.name != "features"}
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in declared:
+            raise DataError(source, prefix + key, value, f"unknown field; known: {', '.join(sorted(declared))}")
+        kind = {"int": int, "float": float, "bool": bool}[str(declared[key].type)]
+        if kind is bool and not isinstance(value, bool):
+            raise DataError(source, prefix + key, value, "must be true or false")
+        if kind is int and (isinstance(value, bool) or not isinstance(value, int)):
+            raise DataError(source, prefix + key, value, "must be an integer")
+        if kind is float and (isinstance(value, bool) or not isinstance(value, int | float)):
+            raise DataError(source, prefix + key, value, "must be a number")
+        out[key] = kind(value)
+    return out
+
+
+PRESETS: dict[str, PlannerModelConfig] = {
+    # small enough to train on two CPU cores in minutes and to plan in a few ms per step
+    "tiny": PlannerModelConfig(dim=64, encoder_layers=2, decoder_layers=2, heads=4, num_modes=6, mlp_ratio=2,
+                               drop_path=0.0, dropout=0.0, fourier_bands=16, ego_state_dropout=0.5),
+    # PLUTO's config/model/pluto_model.yaml sizes
+    "paper": PlannerModelConfig(),
+}
+
+
+def preset(name: str) -> PlannerModelConfig:
+    if name not in PRESETS:
+        raise DataError("--preset", "preset", name, f"unknown preset; known: {', '.join(PRESETS)}")
+    return replace(PRESETS[name])

@@ -1,0 +1,185 @@
+"""Losses of the planner (paper §III-E, PLUTO's trainer): target selection, L_plan, L_cls, L_pred.
+
+Target selection: the expert endpoint (the last real future step) is projected onto every real
+reference line; the target line r* is the one with the smallest lateral distance, the target mode
+m* the arc-length bin of the projection (bin width = reference length / M). L_plan compares the
+(r*, m*) trajectory, or what a refinement hook makes of it (τ* = refine(τ̂)), with the expert
+τ_gt. Headings are compared as wrapped angle differences, so a refined (x, y, θ, v) trajectory and
+a decoder output are treated alike.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from diffplan.features.batch import PlanningBatch
+from diffplan.model.planner_model import PlannerOutput
+
+
+@dataclass(frozen=True, eq=False)
+class Targets:
+    """Per sample: target line (B,) and mode (B,); ``valid`` (B,) False when the sample has no real
+    reference line or no real future step (its L_plan and L_cls are skipped); the endpoint's
+    arc length ``s`` and signed lateral offset ``d`` (B,) on the target line (left positive)."""
+
+    line: Tensor
+    mode: Tensor
+    valid: Tensor
+    s: Tensor
+    d: Tensor
+
+
+@dataclass(frozen=True, eq=False)
+class Refinement:
+    """What a refinement hook returns: τ* (B, T, 4) and its auxiliary cost L_cost (scalar) if any."""
+
+    trajectory: Tensor
+    cost: Tensor | None = None
+
+
+#: τ* = refine(τ̂): (target-query trajectory (B, T, 4), model output, batch) -> Refinement
+RefineHook = Callable[[Tensor, PlannerOutput, PlanningBatch], Refinement]
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """λ of L = λ_pred L_pred + λ_imi (L_plan + L_cls) + λ_ref_free L_ref_free + λ_cost L_cost (SPEC §8)."""
+
+    pred: float = 1.0
+    imi: float = 1.0
+    ref_free: float = 1.0
+    cost: float = 1e-2
+
+
+@dataclass(frozen=True, eq=False)
+class LossOutput:
+    """``total`` is what the optimizer minimises; the terms are its unweighted parts (scalars)."""
+
+    total: Tensor
+    plan: Tensor
+    cls: Tensor
+    pred: Tensor
+    ref_free: Tensor
+    cost: Tensor
+    targets: Targets
+
+    def scalars(self) -> dict[str, float]:
+        return {name: float(getattr(self, name).detach()) for name in ("total", "plan", "cls", "pred", "ref_free",
+                                                                        "cost")}
+
+
+def project_onto_lines(point: Tensor, lines: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Project points (B, 2) onto polylines (B, R, S, 2) whose real points (B, R, S) form a prefix.
+
+    Returns arc length s (B, R), signed lateral offset d (B, R) (left of the line positive) and the
+    Euclidean distance dist (B, R) to the nearest point of the line (inf for a line without real
+    points). Beyond either end the distance is to the end point.
+    """
+    dist_pt = torch.linalg.norm(point[:, None, None, :] - lines, dim=-1).masked_fill(~valid, math.inf)
+    dist_pt0 = dist_pt[..., 0] if lines.shape[2] else point.new_full(lines.shape[:2], math.inf)
+    if lines.shape[2] < 2:  # no segments at all: the distance is to the first point
+        return torch.zeros_like(dist_pt0), dist_pt0, dist_pt0
+    a, b = lines[:, :, :-1], lines[:, :, 1:]  # (B, R, S-1, 2)
+    seg_valid = valid[:, :, :-1] & valid[:, :, 1:]
+    ab = b - a
+    seg_len = torch.linalg.norm(ab, dim=-1) * seg_valid  # (B, R, S-1)
+    start_s = torch.cumsum(seg_len, dim=-1) - seg_len  # arc length at each segment start
+    ap = point[:, None, None, :] - a
+    t = ((ap * ab).sum(-1) / seg_len.clamp(min=1e-9) ** 2).clamp(0.0, 1.0)
+    foot = a + t.unsqueeze(-1) * ab
+    dist_seg = torch.linalg.norm(point[:, None, None, :] - foot, dim=-1).masked_fill(~seg_valid, math.inf)
+    # a line of a single real point has no segment: its distance is to that point (dist_pt0)
+    best_seg = dist_seg.argmin(-1, keepdim=True)  # (B, R, 1)
+    dist = torch.minimum(dist_seg.gather(-1, best_seg).squeeze(-1), dist_pt0)
+    s = (start_s + t * seg_len).gather(-1, best_seg).squeeze(-1)
+    cross = ab[..., 0] * ap[..., 1] - ab[..., 1] * ap[..., 0]
+    side = torch.sign(cross.gather(-1, best_seg).squeeze(-1))
+    use_seg = dist_seg.gather(-1, best_seg).squeeze(-1) <= dist_pt0
+    s = torch.where(use_seg, s, torch.zeros_like(s))
+    d = torch.where(use_seg, side * dist, dist)
+    return s, d, dist
+
+
+def select_targets(batch: PlanningBatch, num_modes: int, ref_length: float) -> Targets:
+    """PLUTO target selection from the expert endpoint (see the module docstring)."""
+    fut_valid = batch.ego_future_valid  # (B, T)
+    steps = torch.arange(fut_valid.shape[1], device=fut_valid.device).expand_as(fut_valid)
+    last = torch.where(fut_valid, steps, torch.zeros_like(steps)).amax(-1)  # (B,)
+    endpoint = batch.ego_future[torch.arange(fut_valid.shape[0], device=last.device), last, 0:2]  # (B, 2)
+    line_ok = batch.ref_valid & batch.ref_point_valid.any(-1)  # (B, R)
+    b = fut_valid.shape[0]
+    if line_ok.shape[1] == 0:
+        zeros = torch.zeros(b, dtype=torch.long, device=last.device)
+        return Targets(zeros, zeros, torch.zeros(b, dtype=torch.bool, device=last.device),
+                       endpoint.new_zeros(b), endpoint.new_zeros(b))
+    s, d, dist = project_onto_lines(endpoint, batch.ref_points, batch.ref_point_valid & line_ok.unsqueeze(-1))
+    line = dist.masked_fill(~line_ok, math.inf).argmin(-1)  # (B,)
+    rows = torch.arange(b, device=line.device)
+    s_star = s[rows, line]
+    mode = torch.floor(s_star / (ref_length / num_modes)).long().clamp(0, num_modes - 1)
+    valid = line_ok.any(-1) & fut_valid.any(-1)
+    return Targets(line=line, mode=mode, valid=valid, s=s_star, d=d[rows, line])
+
+
+def trajectory_loss(traj: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """SmoothL1 over (x, y, wrapped θ, v) summed over channels, averaged over real steps.
+
+    traj, target (..., T, 4); valid (..., T). 0 (with a gradient path) when nothing is real.
+    """
+    diff = traj - target
+    dtheta = torch.remainder(diff[..., 2] + math.pi, 2 * math.pi) - math.pi
+    diff = torch.cat([diff[..., 0:2], dtheta.unsqueeze(-1), diff[..., 3:4]], dim=-1)
+    per_step = F.smooth_l1_loss(diff, torch.zeros_like(diff), reduction="none").sum(-1)
+    w = valid.to(per_step.dtype)
+    return (per_step * w).sum() / w.sum().clamp(min=1.0)
+
+
+def prediction_loss(pred: Tensor, batch: PlanningBatch) -> Tensor:
+    """SmoothL1 over (x, y, wrapped θ) of the agent futures (B, A, T, 3), masked by validity."""
+    target = batch.agent_future
+    diff = pred - target
+    dtheta = torch.remainder(diff[..., 2] + math.pi, 2 * math.pi) - math.pi
+    diff = torch.cat([diff[..., 0:2], dtheta.unsqueeze(-1)], dim=-1)
+    per_step = F.smooth_l1_loss(diff, torch.zeros_like(diff), reduction="none").sum(-1)
+    w = (batch.agent_future_valid & batch.agent_valid.any(-1, keepdim=True)).to(per_step.dtype)
+    return (per_step * w).sum() / w.sum().clamp(min=1.0)
+
+
+def compute_losses(out: PlannerOutput, batch: PlanningBatch, num_modes: int, ref_length: float,
+                   weights: LossWeights = LossWeights(), refine: RefineHook | None = None) -> LossOutput:
+    """All planner losses for one batch (``batch`` already sanitised, as the model sees it)."""
+    targets = select_targets(batch, num_modes, ref_length)
+    b = batch.batch_size
+    rows = torch.arange(b, device=targets.line.device)
+    fut_valid = batch.ego_future_valid
+    zero = out.ref_free.sum() * 0.0  # keeps the graph when a term has no sample
+    # the target query's trajectory (B, T, 4); the reference-free one where a sample has no line
+    has_line = (batch.ref_valid & batch.ref_point_valid.any(-1)).any(-1)
+    if out.trajectories.shape[1] > 0:
+        chosen = out.trajectories[rows, targets.line, targets.mode]
+        chosen = torch.where(has_line[:, None, None], chosen, out.ref_free)
+    else:
+        chosen = out.ref_free
+    cost = zero
+    if refine is not None:
+        refined = refine(chosen, out, batch)
+        chosen = refined.trajectory
+        cost = refined.cost if refined.cost is not None else zero
+    has = targets.valid
+    plan = trajectory_loss(chosen[has], batch.ego_future[has], fut_valid[has]) if bool(has.any()) else zero
+    if bool(has.any()):
+        logits = out.scores.reshape(b, -1)[has]  # (B', R·M), padded lines at INVALID_SCORE
+        label = (targets.line * num_modes + targets.mode)[has]
+        cls = F.cross_entropy(logits, label)
+    else:
+        cls = zero
+    ref_free = trajectory_loss(out.ref_free, batch.ego_future, fut_valid)
+    pred = prediction_loss(out.prediction, batch)
+    total = weights.pred * pred + weights.imi * (plan + cls) + weights.ref_free * ref_free + weights.cost * cost
+    return LossOutput(total=total, plan=plan, cls=cls, pred=pred, ref_free=ref_free, cost=cost, targets=targets)

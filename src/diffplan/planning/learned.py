@@ -1,0 +1,146 @@
+"""``LearnedPlanner``: the trained PLUTO-style model in the closed loop.
+
+Every step: simulation-entry features (the same builder as training) -> model (eval,
+inference mode) -> the highest-score candidate (the reference-free trajectory when there is no
+reference line) -> from the subject frame (box centre at now) to the world -> rear-axle poses
+(80, 3) and speeds. Weights come from safetensors and the config from JSON; nothing is unpickled.
+
+With a semantic source (M3 / M3*: options ``llm=LLM_RUN`` and ``schedule=NAME``) the model also
+gets F_sem from the frozen LLM behind the complexity-aware scheduler: the LLM runs inside the step
+only when the schedule calls it, otherwise the last (possibly stale) feature is reused, exactly as
+in deployment; its time is part of the step the simulator measures.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from diffplan.errors import CheckpointError, DiffplanError
+from diffplan.features.batch import collate
+from diffplan.geometry import wrap_angle
+from diffplan.model.config import PlannerModelConfig
+from diffplan.model.planner_model import PlannerModel, PlannerOutput
+from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
+from diffplan.sim.datatypes import VehicleParameters
+
+if TYPE_CHECKING:
+    from diffplan.model.semantics.scheduler import ScheduledSemantics
+
+
+def subject_to_world(traj: NDArray[np.floating], origin: NDArray[np.floating],
+                     vehicle: VehicleParameters) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Box-centre (x, y, θ, v) (T, 4) in the subject frame at ``origin`` = (x_c, y_c, θ_c) ->
+    world rear-axle poses (T, 3) and speeds (T,) (negative speeds clipped to 0: no reversing)."""
+    t = np.asarray(traj, dtype=np.float64)
+    x0, y0, th0 = (float(v) for v in origin)
+    c, s = np.cos(th0), np.sin(th0)
+    cx = x0 + c * t[:, 0] - s * t[:, 1]
+    cy = y0 + s * t[:, 0] + c * t[:, 1]
+    heading = wrap_angle(t[:, 2] + th0)
+    d = vehicle.rear_axle_to_center
+    poses = np.stack([cx - d * np.cos(heading), cy - d * np.sin(heading), heading], axis=-1)
+    return poses, np.maximum(t[:, 3], 0.0)
+
+
+def _option(options: dict[str, Any], key: str, kind: type, default: Any) -> Any:
+    if key not in options:
+        return default
+    value = options.pop(key)
+    try:
+        return kind(value)
+    except (TypeError, ValueError) as exc:
+        raise DiffplanError(f"learned planner option {key}={value!r} is not a {kind.__name__}") from exc
+
+
+class LearnedPlanner(Planner):
+    name = "learned"
+
+    def __init__(self, model: PlannerModel, device: str = "cpu", threads: int = 1,
+                 semantic: ScheduledSemantics | None = None) -> None:
+        self.model = model.to(device).eval()
+        self.semantic = semantic
+        self.semantic_ms: list[float] = []  # F_sem per step: the LLM's time when it is called, else ~0
+        self.cfg: PlannerModelConfig = model.cfg
+        self.device = device
+        if threads > 0:
+            torch.set_num_threads(threads)
+        # trained weights produce subnormal activations that make CPU kernels several times slower
+        torch.set_flush_denormal(True)
+        self._init: PlannerInitialization | None = None
+        self.last_output: PlannerOutput | None = None
+        self.timings: list[tuple[float, float]] = []  # (features ms, model ms) per step
+
+    @staticmethod
+    def from_checkpoint(path: str, **options: Any) -> LearnedPlanner:
+        """``path``: a RUN directory, a ``.safetensors`` weights file or a ``*.ckpt`` training
+        checkpoint. Options: ``device`` (cpu), ``threads`` (torch intra-op threads, default 1: at
+        batch 1 a second thread barely helps and stalls whenever the core is shared; 0 keeps the
+        process setting), ``llm`` (an LLM run directory from ``diffplan llm train``, required by a
+        planner trained with semantic features; ``none`` runs it without them) and ``schedule``
+        (the LLM schedule, default ``adaptive``; see ``diffplan.model.semantics.scheduler``)."""
+        from diffplan.training.checkpoint import load_weights
+
+        opts = dict(options)
+        device = _option(opts, "device", str, "cpu")
+        threads = _option(opts, "threads", int, 1)
+        llm = _option(opts, "llm", str, None)
+        schedule = _option(opts, "schedule", str, None)
+        if opts:
+            raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
+                                "(known: device, threads, llm, schedule)")
+        weights, cfg = load_weights(Path(path))
+        model = PlannerModel(cfg)
+        try:
+            model.load_state_dict(weights, strict=True)
+        except RuntimeError as exc:
+            raise CheckpointError(f"{path}: the weights do not match the model config ({exc})"[:600]) from exc
+        semantic = None
+        if llm is None and cfg.semantic_dim > 0:
+            raise DiffplanError(f"{path}: the planner was trained with LLM features (semantic_dim={cfg.semantic_dim}); "
+                                "pass --option llm=LLM_RUN (or llm=none to run it without them)")
+        if llm is None or llm.lower() == "none":
+            if schedule is not None:
+                raise DiffplanError("learned planner option schedule= needs llm=LLM_RUN")
+        else:
+            from diffplan.model.semantics.run import scheduled_source
+
+            semantic = scheduled_source(llm, schedule or "adaptive", cfg, device)
+        return LearnedPlanner(model, device=device, threads=threads, semantic=semantic)
+
+    def initialize(self, init: PlannerInitialization) -> None:
+        self._init = init
+        if self.semantic is not None:
+            self.semantic.reset()
+
+    def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
+        from diffplan.features.builder import features_from_sim
+
+        if self._init is None:
+            raise DiffplanError("LearnedPlanner.initialize() must be called before compute_trajectory()")
+        t0 = time.perf_counter()
+        feats = features_from_sim(self._init, inp, self.cfg.features)
+        batch = collate([feats]).to(self.device)
+        t1 = time.perf_counter()
+        e = inp.ego_now
+        centre = e.center(self._init.vehicle)[0]
+        origin = np.array([centre[0], centre[1], float(e.heading[0])])
+        semantic = None
+        if self.semantic is not None:
+            from diffplan.model.semantics.scheduler import StepContext
+
+            ctx = StepContext(inp.iteration, feats, batch, self._init.map, self._init.route, origin, inp.traffic_lights)
+            semantic = self.semantic.step(ctx)[:, None]  # (1, 1, D): one semantic token
+        t2 = time.perf_counter()
+        with torch.inference_mode():
+            out = self.model(batch, semantic)
+        self.timings.append(((t1 - t0) * 1e3, (time.perf_counter() - t2) * 1e3))
+        self.semantic_ms.append((t2 - t1) * 1e3)
+        self.last_output = out
+        poses, speeds = subject_to_world(out.best[0].cpu().numpy(), origin, self._init.vehicle)
+        return Trajectory(poses=poses, speeds=speeds)

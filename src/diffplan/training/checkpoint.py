@@ -1,0 +1,286 @@
+"""Checkpoints that never unpickle: tensors in safetensors, everything else in JSON.
+
+``SafetensorsCheckpointIO`` is a Lightning ``CheckpointIO``: a checkpoint ``NAME.ckpt`` is a
+directory holding ``tensors.safetensors`` (every tensor of Lightning's checkpoint dict: weights,
+optimizer moments, step counters) and ``state.json`` (the rest: loop state, counters,
+hyper-parameters, with references to the tensors and the sha256 of the tensor file). It is
+written into a temporary sibling directory and renamed into place, so a kill -9 leaves either the
+previous checkpoint or the new one, never half of one. Loading checks the checksum first; a
+missing, truncated or altered checkpoint raises ``CheckpointError``.
+
+Final weights are a plain ``model.safetensors`` whose metadata carries the model config JSON.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from lightning.pytorch.plugins.io import CheckpointIO
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import load_file, save_file
+
+from diffplan.errors import CheckpointError, DataError
+from diffplan.model.config import PlannerModelConfig
+
+FORMAT = "diffplan-checkpoint/1"
+WEIGHTS_FORMAT = "diffplan-planner-weights/1"
+STATE_FILE = "state.json"
+TENSOR_FILE = "tensors.safetensors"
+WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+# ----------------------------------------------------------------------------- JSON encoding
+class _Encoder:
+    """Checkpoint dict -> JSON-able tree + flat tensor dict. Markers are one-key dicts
+    (``__tensor__``, ``__tuple__``, ``__dict__``, ``__path__``); a real dict whose keys are not all
+    plain strings (or look like markers) is stored as ``{"__dict__": [[k, v], ...]}``."""
+
+    def __init__(self) -> None:
+        self.tensors: dict[str, torch.Tensor] = {}
+
+    def encode(self, obj: Any, where: str) -> Any:
+        if obj is None or isinstance(obj, bool | int | float | str):
+            return obj
+        if isinstance(obj, torch.Tensor):
+            key = f"t{len(self.tensors)}"
+            self.tensors[key] = obj.detach().to("cpu").contiguous().clone()
+            return {"__tensor__": key}
+        if isinstance(obj, np.generic):
+            return obj.item()
+        if isinstance(obj, Path):
+            return {"__path__": str(obj)}
+        if isinstance(obj, tuple):
+            return {"__tuple__": [self.encode(v, f"{where}[{i}]") for i, v in enumerate(obj)]}
+        if isinstance(obj, list):
+            return [self.encode(v, f"{where}[{i}]") for i, v in enumerate(obj)]
+        if isinstance(obj, dict):
+            if all(isinstance(k, str) and not k.startswith("__") for k in obj):
+                return {k: self.encode(v, f"{where}.{k}") for k, v in obj.items()}
+            return {"__dict__": [[self.encode(k, where), self.encode(v, f"{where}.{k}")] for k, v in obj.items()]}
+        raise CheckpointError(f"cannot store {type(obj).__name__} at {where} in a safetensors+JSON checkpoint")
+
+
+def _decode(obj: Any, tensors: dict[str, torch.Tensor], where: str) -> Any:
+    if isinstance(obj, list):
+        return [_decode(v, tensors, where) for v in obj]
+    if not isinstance(obj, dict):
+        return obj
+    if len(obj) == 1:
+        (key, val), = obj.items()
+        if key == "__tensor__":
+            if val not in tensors:
+                raise CheckpointError(f"{where}: tensor {val!r} is missing from {TENSOR_FILE}")
+            return tensors[val]
+        if key == "__tuple__":
+            return tuple(_decode(v, tensors, where) for v in val)
+        if key == "__path__":
+            return Path(val)
+        if key == "__dict__":
+            return {_decode(k, tensors, where): _decode(v, tensors, where) for k, v in val}
+    return {k: _decode(v, tensors, where) for k, v in obj.items()}
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """sha256 over names, dtypes, shapes and bytes of the tensors (order-independent)."""
+    h = hashlib.sha256()
+    for key in sorted(tensors):
+        t = tensors[key].detach().to("cpu").contiguous()
+        h.update(f"{key}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+# ----------------------------------------------------------------------------- checkpoints
+def save_checkpoint_dir(checkpoint: dict[str, Any], path: str | Path) -> Path:
+    """Write a checkpoint dict as ``path/`` (state.json + tensors.safetensors), atomically."""
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    enc = _Encoder()
+    tree = enc.encode(checkpoint, "checkpoint")
+    tmp = final.parent / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        save_file(enc.tensors, str(tmp / TENSOR_FILE))
+        state = {"format": FORMAT, "tensors_sha256": _sha256(tmp / TENSOR_FILE), "num_tensors": len(enc.tensors),
+                 "checkpoint": tree}
+        (tmp / STATE_FILE).write_text(json.dumps(state))
+        for name in (TENSOR_FILE, STATE_FILE):
+            _fsync(tmp / name)
+        old = None
+        if final.exists():
+            old = final.parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}"
+            final.rename(old)
+        tmp.rename(final)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return final
+
+
+def read_checkpoint_state(path: str | Path) -> dict[str, Any]:
+    """The JSON part of a checkpoint (no tensors loaded); CheckpointError if unreadable."""
+    p = Path(path)
+    if not (p / STATE_FILE).is_file() or not (p / TENSOR_FILE).is_file():
+        raise CheckpointError(f"{p}: not a checkpoint (needs {STATE_FILE} and {TENSOR_FILE}); "
+                              "it is missing or was not written completely")
+    try:
+        state = json.loads((p / STATE_FILE).read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{p / STATE_FILE}: corrupted checkpoint state ({exc})") from exc
+    if not isinstance(state, dict) or state.get("format") != FORMAT or "checkpoint" not in state:
+        raise CheckpointError(f"{p / STATE_FILE}: not a {FORMAT} checkpoint")
+    return state
+
+
+def load_checkpoint_dir(path: str | Path, device: str | torch.device = "cpu") -> dict[str, Any]:
+    """Read a checkpoint written by ``save_checkpoint_dir``; verifies the tensor file's sha256."""
+    p = Path(path)
+    state = read_checkpoint_state(p)
+    digest = _sha256(p / TENSOR_FILE)
+    if digest != state.get("tensors_sha256"):
+        raise CheckpointError(f"{p / TENSOR_FILE}: checksum mismatch, the checkpoint is corrupted or truncated "
+                              "(delete it to resume from an earlier one)")
+    try:
+        tensors = load_file(str(p / TENSOR_FILE), device=str(device))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{p / TENSOR_FILE}: unreadable tensors ({exc})") from exc
+    result: dict[str, Any] = _decode(state["checkpoint"], tensors, str(p))
+    return result
+
+
+def checkpoint_step(path: str | Path) -> int:
+    return int(read_checkpoint_state(path)["checkpoint"].get("global_step", -1))
+
+
+def latest_checkpoint(directory: str | Path) -> Path | None:
+    """The checkpoint with the highest global step under ``directory`` (temporary dirs ignored)."""
+    d = Path(directory)
+    if not d.is_dir():
+        return None
+    found = [(checkpoint_step(c), c) for c in sorted(d.glob("*.ckpt")) if c.is_dir() and not c.name.startswith(".")]
+    return max(found)[1] if found else None
+
+
+def remove_stale_temporaries(directory: str | Path) -> int:
+    """Clean up after a save that was killed: a ``.NAME.old-*`` whose NAME is gone (killed between
+    the two renames of an overwrite) is moved back to NAME; other ``.NAME.tmp-*`` / ``.NAME.old-*``
+    leftovers are deleted. Returns how many leftovers there were."""
+    d = Path(directory)
+    stale = sorted(p for p in d.glob(".*.ckpt.*-*") if p.is_dir()) if d.is_dir() else []
+    for p in stale:
+        name, _, kind = p.name[1:].rpartition(".")
+        if kind.startswith("old-") and not (d / name).exists():
+            p.rename(d / name)
+        else:
+            shutil.rmtree(p, ignore_errors=True)
+    return len(stale)
+
+
+class SafetensorsCheckpointIO(CheckpointIO):
+    """Lightning's checkpoint I/O through ``save_checkpoint_dir`` / ``load_checkpoint_dir``."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: str | Path, storage_options: Any | None = None) -> None:
+        if storage_options is not None:
+            raise TypeError("SafetensorsCheckpointIO takes no storage_options")
+        save_checkpoint_dir(checkpoint, path)
+
+    def load_checkpoint(self, path: str | Path, map_location: Any | None = None,
+                        weights_only: bool | None = None) -> dict[str, Any]:
+        device = map_location if isinstance(map_location, str | torch.device) else "cpu"
+        return load_checkpoint_dir(path, device)
+
+    def remove_checkpoint(self, path: str | Path) -> None:
+        p = Path(path)
+        if p.is_dir():
+            shutil.rmtree(p)
+        elif p.exists():
+            p.unlink()
+
+
+# ----------------------------------------------------------------------------- final weights
+def save_weights(path: str | Path, state_dict: dict[str, torch.Tensor], cfg: PlannerModelConfig) -> Path:
+    """``model.safetensors`` with the model config JSON in its metadata, atomically."""
+    final = Path(path)
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.parent / f".{final.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in state_dict.items()}
+    try:
+        save_file(tensors, str(tmp), metadata={"format": WEIGHTS_FORMAT, "model_config": cfg.to_json(),
+                                               "tensors_sha256": _tensor_digest(tensors)})
+        _fsync(tmp)
+        os.replace(tmp, final)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return final
+
+
+def _config_from(meta: dict[str, str] | None, sibling: Path, source: Path) -> PlannerModelConfig:
+    try:
+        if meta and "model_config" in meta:
+            return PlannerModelConfig.from_json(meta["model_config"], str(source))
+        if sibling.is_file():
+            run = json.loads(sibling.read_text())
+            return PlannerModelConfig.from_dict(run.get("model", run), str(sibling))
+    except (DataError, json.JSONDecodeError) as exc:
+        raise CheckpointError(f"{source}: its model config is invalid ({exc})") from exc
+    raise CheckpointError(f"{source}: no model config (neither in the file's metadata nor in {sibling})")
+
+
+def load_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], PlannerModelConfig]:
+    """Model weights and config from a RUN directory, a ``.safetensors`` file or a training
+    checkpoint directory (``*.ckpt``)."""
+    p = Path(path)
+    if p.is_dir() and (p / STATE_FILE).exists():
+        ckpt = load_checkpoint_dir(p)
+        hparams = ckpt.get("hyper_parameters", {})
+        if "model" not in hparams:
+            raise CheckpointError(f"{p}: the checkpoint's hyper-parameters hold no model config")
+        try:
+            cfg = PlannerModelConfig.from_dict(hparams["model"], str(p))
+        except DataError as exc:
+            raise CheckpointError(f"{p}: its model config is invalid ({exc})") from exc
+        weights = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+        return weights, cfg
+    if p.is_dir():
+        p = p / WEIGHTS_FILE
+    if not p.is_file():
+        raise CheckpointError(f"{p}: no such weights file (expected a RUN directory, a .safetensors file "
+                              "or a *.ckpt checkpoint directory)")
+    try:
+        with safe_open(str(p), "pt") as f:
+            meta = f.metadata()
+        weights = load_file(str(p))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise CheckpointError(f"{p}: corrupted or truncated weights file ({exc})") from exc
+    expected = (meta or {}).get("tensors_sha256")
+    if expected is not None and _tensor_digest(weights) != expected:
+        raise CheckpointError(f"{p}: checksum mismatch, the weights file is corrupted")
+    return weights, _config_from(meta, p.parent / CONFIG_FILE, p)

@@ -1,0 +1,157 @@
+"""``train``: one function from a preset and a feature cache to a run directory.
+
+    RUN/config.json          preset, model and training config, data location, result summary
+    RUN/model.safetensors    final weights (model config in the file's metadata)
+    RUN/checkpoints/*.ckpt   resumable training checkpoints (safetensors + JSON, never pickled)
+    RUN/logs/version_N/      Lightning CSV logs (TensorBoard too when it is installed)
+
+A checkpoint is written every ``checkpoint_every`` optimizer steps, so a run killed at any moment
+(kill -9 included) resumes with ``resume=True`` from the last one and repeats at most one interval.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import uuid
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+from lightning.fabric.utilities.rank_zero import rank_zero_only
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger, Logger
+
+from diffplan.errors import DiffplanError
+from diffplan.model.config import PlannerModelConfig
+from diffplan.model.config import preset as model_preset
+from diffplan.training.checkpoint import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    SafetensorsCheckpointIO,
+    latest_checkpoint,
+    remove_stale_temporaries,
+    save_weights,
+)
+from diffplan.training.data import PlanningDataModule
+from diffplan.training.module import TRAIN_PRESETS, PlannerModule, TrainConfig, apply_overrides
+
+# Lightning warnings that say nothing about this setup (a dataclass batch moved by the module,
+# an empty validation split on purpose, a torch deprecation inside Lightning)
+_NOISE = (".*overridden `transfer_batch_to_device`.*", ".*Total length of .* across ranks is zero.*",
+          ".*isinstance\\(treespec, LeafSpec\\).*", ".*smaller than the logging interval.*")
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    run_dir: Path
+    weights: Path
+    global_step: int
+    epochs_done: int
+    resumed_from: Path | None
+    metrics: dict[str, float]
+    is_global_zero: bool = True  # False in the other DDP processes
+
+
+def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def _feature_config_of_cache(data_dir: Path) -> dict[str, Any] | None:
+    """The FeatureConfig a feature cache was built with (its manifest's options), if recorded."""
+    manifest = data_dir / "manifest.json"
+    if not manifest.is_file():
+        return None
+    try:
+        options = json.loads(manifest.read_text()).get("options", {})
+    except json.JSONDecodeError:
+        return None
+    feat = options.get("features") if isinstance(options, dict) else None
+    return feat if isinstance(feat, dict) else None
+
+
+def resolve_configs(preset: str, overrides: dict[str, Any],
+                    data_dir: Path | None) -> tuple[PlannerModelConfig, TrainConfig]:
+    """The preset's configs with the overrides applied and the cache's feature config adopted."""
+    if preset not in TRAIN_PRESETS:
+        raise DiffplanError(f"unknown preset {preset!r}; known: {', '.join(TRAIN_PRESETS)}")
+    model_cfg, train_cfg = apply_overrides(model_preset(preset), TRAIN_PRESETS[preset], overrides)
+    feat = _feature_config_of_cache(data_dir) if data_dir is not None else None
+    if feat is not None:  # the planner must rebuild the features its weights were trained on
+        model_cfg = model_cfg.with_overrides({f"features.{k}": v for k, v in feat.items()}, str(data_dir))
+    return model_cfg, train_cfg
+
+
+def _prepare_run_dir(run: Path, record: dict[str, Any], resume: bool) -> None:
+    cfg_path = run / CONFIG_FILE
+    if cfg_path.exists():
+        if not resume:
+            raise DiffplanError(f"{run} already holds a run; pass --resume to continue it or choose another -o")
+        stored = json.loads(cfg_path.read_text())
+        diff = [k for k in ("model", "train") if stored.get(k) != record[k]]
+        if diff:
+            raise DiffplanError(f"{run}: --resume with a different {' and '.join(diff)} config than the stored run "
+                                f"({cfg_path}); use the same preset and overrides")
+        record = {**stored, **{k: record[k] for k in ("model", "train", "preset")}}
+    run.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(cfg_path, record)
+    remove_stale_temporaries(run / "checkpoints")
+
+
+def _loggers(run: Path) -> list[Logger]:
+    loggers: list[Logger] = [CSVLogger(str(run), name="logs")]
+    if importlib.util.find_spec("tensorboard") is not None:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        loggers.append(TensorBoardLogger(str(run), name="tensorboard"))
+    return loggers
+
+
+def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str, Any] | None = None,
+          resume: bool = False, devices: int = 1, accelerator: str = "auto", progress: bool = True,
+          datamodule: L.LightningDataModule | None = None, callbacks: list[Callback] | None = None) -> TrainResult:
+    """Train the planner; ``datamodule`` replaces the cache at ``data_dir`` (tests, custom data)."""
+    overrides = dict(overrides or {})
+    model_cfg, train_cfg = resolve_configs(preset, overrides, data_dir)
+    run = Path(out_dir)
+    record = {"preset": preset, "model": model_cfg.to_dict(), "train": train_cfg.to_dict(),
+              "data": str(data_dir) if data_dir is not None else None}
+    ckpt_cb = ModelCheckpoint(dirpath=str(run / "checkpoints"), filename="{step:08d}",
+                              every_n_train_steps=train_cfg.checkpoint_every, save_top_k=1, save_last=False)
+    try:
+        trainer = L.Trainer(
+            accelerator=accelerator, devices=devices, strategy="ddp" if devices > 1 else "auto",
+            max_epochs=train_cfg.epochs, max_steps=train_cfg.max_steps, gradient_clip_val=train_cfg.grad_clip,
+            gradient_clip_algorithm="norm", logger=_loggers(run), callbacks=[ckpt_cb, *(callbacks or [])],
+            plugins=[SafetensorsCheckpointIO()], enable_progress_bar=progress, enable_model_summary=progress,
+            default_root_dir=str(run), log_every_n_steps=10, num_sanity_val_steps=0,
+            check_val_every_n_epoch=train_cfg.val_every_epochs)
+    except Exception as exc:  # Lightning's misconfiguration errors (e.g. no GPU) as one clear line
+        raise DiffplanError(f"cannot set up training on accelerator={accelerator!r} devices={devices}: {exc}") from exc
+    if getattr(rank_zero_only, "rank", 0) == 0:  # DDP children re-enter here after rank 0 set the run up
+        _prepare_run_dir(run, record, resume)
+    L.seed_everything(train_cfg.seed, workers=True, verbose=False)
+    dm = datamodule or PlanningDataModule(data_dir, train_cfg.batch_size, train_cfg.num_workers, train_cfg.seed,
+                                          semantic=model_cfg.semantic_dim > 0)  # M3 / M3*: cached F_sem
+    module = PlannerModule(model_cfg.to_dict(), train_cfg.to_dict())
+    ckpt = latest_checkpoint(run / "checkpoints") if resume else None
+    with warnings.catch_warnings():
+        for noise in _NOISE + ((".*Checkpoint directory .* exists and is not empty.*",) if resume else ()):
+            warnings.filterwarnings("ignore", message=noise)
+        trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt) if ckpt else None)
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
+    weights = run / WEIGHTS_FILE
+    if trainer.is_global_zero:
+        save_weights(weights, module.model.state_dict(), model_cfg)
+        stored = json.loads((run / CONFIG_FILE).read_text())
+        stored["result"] = {"global_step": trainer.global_step, "epochs_done": trainer.current_epoch,
+                            "resumed_from": str(ckpt) if ckpt else None, "metrics": metrics}
+        write_json_atomic(run / CONFIG_FILE, stored)
+    return TrainResult(run_dir=run, weights=weights, global_step=trainer.global_step,
+                       epochs_done=trainer.current_epoch, resumed_from=ckpt, metrics=metrics,
+                       is_global_zero=trainer.is_global_zero)

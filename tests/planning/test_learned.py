@@ -1,0 +1,118 @@
+"""The learned planner: frame conversion by hand, loading, and closed loop in the simulator."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from diffplan.errors import CheckpointError, DiffplanError
+from diffplan.evaluation.planners import PlannerSpec, build_planner
+from diffplan.features.batch import PlanningBatch
+from diffplan.model.config import PlannerModelConfig, preset
+from diffplan.model.planner_model import PlannerModel, PlannerOutput
+from diffplan.planning.learned import LearnedPlanner, subject_to_world
+from diffplan.sim.datatypes import VehicleParameters
+from diffplan.sim.simulator import SimConfig, run_scenario
+from diffplan.training.checkpoint import save_weights
+from tests.scenes import road_scenario
+
+CFG = dataclasses.replace(preset("tiny"), dim=32, fourier_bands=8, num_modes=4)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A RUN directory as training leaves it (untrained weights)."""
+    run = tmp_path_factory.mktemp("run")
+    torch.manual_seed(0)
+    save_weights(run / "model.safetensors", PlannerModel(CFG).state_dict(), CFG)
+    (run / "config.json").write_text(json.dumps({"preset": "tiny", "model": CFG.to_dict()}))
+    return run
+
+
+def test_subject_frame_to_world_rear_axle_by_hand() -> None:
+    vehicle = VehicleParameters()
+    d = vehicle.rear_axle_to_center  # 5.176 / 2 - 1.127 = 1.461
+    assert d == pytest.approx(1.461)
+    origin = np.array([10.0, 5.0, np.pi / 2])  # box centre now, heading north
+    traj = np.array([[2.0, 0.0, 0.0, 3.0],  # 2 m ahead: centre (10, 7), heading north
+                     [0.0, 1.0, np.pi / 2, -1.0]])  # 1 m to the left (west), turned west
+    poses, speeds = subject_to_world(traj, origin, vehicle)
+    np.testing.assert_allclose(poses[0], [10.0, 7.0 - d, np.pi / 2], atol=1e-12)
+    np.testing.assert_allclose(poses[1], [9.0 + d, 5.0, -np.pi], atol=1e-12)  # heading wrapped to [-pi, pi)
+    np.testing.assert_allclose(speeds, [3.0, 0.0])  # no reversing
+
+
+class _Straight(PlannerModel):
+    """Plans 'keep the current speed straight ahead' in the subject frame (an oracle for frames)."""
+
+    def forward(self, batch: PlanningBatch, semantic: torch.Tensor | None = None,
+                semantic_mask: torch.Tensor | None = None) -> PlannerOutput:
+        out = super().forward(batch)
+        v = batch.ego_state[:, 3:4]
+        t = torch.arange(1, 81, dtype=torch.float32)[None] * 0.1
+        best = torch.stack([v * t, torch.zeros_like(t * v), torch.zeros_like(t * v), v.expand(-1, 80)], -1)
+        return dataclasses.replace(out, best=best)
+
+
+def test_closed_loop_follows_the_model_plan_in_world_coordinates() -> None:
+    """With a perfect controller the ego executes the plan's first pose: a wrong frame (e.g. the
+    box centre taken as the rear axle) would make it jump or drift every step."""
+    torch.manual_seed(0)
+    planner = LearnedPlanner(_Straight(CFG))
+    scenario = road_scenario([(0.0, 0.0, 0.0, 8.0), (40.0, 3.5, 0.0, 8.0)])
+    result = run_scenario(scenario, planner, SimConfig(controller="perfect"))
+    assert result.failure == ""
+    ego = result.log.ego
+    steps = np.arange(len(ego))
+    start = ego.x[0]
+    np.testing.assert_allclose(ego.x, start + 8.0 * 0.1 * steps, atol=1e-3)
+    np.testing.assert_allclose(ego.y, 0.0, atol=1e-6)
+    np.testing.assert_allclose(ego.heading, 0.0, atol=1e-6)
+
+
+def test_learned_planner_runs_closed_loop_from_a_run_directory(run_dir: Path) -> None:
+    scenario = road_scenario([(0.0, 0.0, 0.0, 8.0), (30.0, 0.0, 0.0, 6.0), (5.0, 3.5, 0.0, 9.0)])
+    planner = build_planner(PlannerSpec("learned", str(run_dir), (("threads", "1"),)), scenario)
+    assert isinstance(planner, LearnedPlanner) and planner.cfg == CFG
+    result = run_scenario(scenario, planner, SimConfig(steps=30))
+    assert result.failure == ""
+    assert len(result.log.timestamps) == 31
+    out = planner.last_output
+    assert out is not None and out.best.shape == (1, 80, 4) and int(out.best_index[0]) >= 0  # a reference line
+    assert np.isfinite(result.planner_ms).all()
+
+
+def test_the_loaded_model_equals_the_saved_one(run_dir: Path) -> None:
+    torch.manual_seed(0)
+    original = PlannerModel(CFG)
+    planner = LearnedPlanner.from_checkpoint(str(run_dir / "model.safetensors"))
+    for k, v in original.state_dict().items():
+        assert torch.equal(planner.model.state_dict()[k], v), k
+    assert not planner.model.training
+
+
+def test_bad_checkpoints_and_options_give_clear_errors(run_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(CheckpointError, match="no such weights file"):
+        LearnedPlanner.from_checkpoint(str(tmp_path / "missing"))
+    with pytest.raises(DiffplanError, match="unknown learned planner options: colour"):
+        LearnedPlanner.from_checkpoint(str(run_dir), colour="red")
+    with pytest.raises(DiffplanError, match="threads='many'"):
+        LearnedPlanner.from_checkpoint(str(run_dir), threads="many")
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    other = dataclasses.replace(CFG, dim=64)
+    save_weights(bad / "model.safetensors", PlannerModel(CFG).state_dict(), other)  # config does not match
+    with pytest.raises(CheckpointError, match="do not match the model config"):
+        LearnedPlanner.from_checkpoint(str(bad))
+    data = (run_dir / "model.safetensors").read_bytes()
+    (bad / "model.safetensors").write_bytes(data[:200])
+    with pytest.raises(CheckpointError, match="corrupted or truncated"):
+        LearnedPlanner.from_checkpoint(str(bad))
+    with pytest.raises(DiffplanError, match="needs --checkpoint"):
+        build_planner(PlannerSpec("learned"), road_scenario([(0.0, 0.0, 0.0, 5.0)]))
+    assert PlannerModelConfig.from_json(CFG.to_json()) == CFG

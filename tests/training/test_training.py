@@ -1,0 +1,329 @@
+"""Training: optimiser set-up, safetensors+JSON checkpoints, the CLI end to end on a SUMO feature
+cache, and resume after a real kill -9."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import pickle
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import pytest
+import torch
+from lightning.pytorch.callbacks import Callback
+
+from diffplan.cli import main
+from diffplan.errors import CheckpointError, DataError, DiffplanError
+from diffplan.features.batch import FeatureConfig
+from diffplan.model.config import PlannerModelConfig, preset
+from diffplan.model.planner_model import PlannerModel
+from diffplan.training.checkpoint import (
+    latest_checkpoint,
+    load_checkpoint_dir,
+    load_weights,
+    remove_stale_temporaries,
+    save_checkpoint_dir,
+    save_weights,
+)
+from diffplan.training.module import TRAIN_PRESETS, WarmupCosine, apply_overrides, parameter_groups
+from diffplan.training.train import train
+
+REPO = Path(__file__).resolve().parents[2]
+# small enough for two shared CPU cores; the feature config differs from the default on purpose
+SMALL = {"dim": 32, "fourier_bands": 8, "num_modes": 4, "batch_size": 8}
+FEATURES = FeatureConfig(num_agents=8, num_lanes=16, num_ref_lines=3, num_crosswalks=2)
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two short SUMO recordings (one goes to val) built into a feature cache."""
+    from diffplan.features.dataset import build_dataset
+    from diffplan.scenario import sumo_gen
+
+    logs = tmp_path_factory.mktemp("sumo")
+    for seed in (0, 1):
+        sumo_gen.generate("cross", logs / f"cross_s{seed}", minutes=0.6, seed=seed)
+    out = tmp_path_factory.mktemp("cache") / "ds"
+    manifest = build_dataset([logs], out, augment="none", sample_every=10, cfg=FEATURES)
+    assert manifest.num_samples >= 16
+    return out
+
+
+# ----------------------------------------------------------------------------- optimiser
+def test_weight_decay_only_on_weight_matrices() -> None:
+    model = PlannerModel(preset("tiny"))
+    groups = parameter_groups(model, 1e-4)
+    decay, no_decay = ({id(p) for p in g["params"]} for g in groups)
+    assert groups[0]["weight_decay"] == 1e-4 and groups[1]["weight_decay"] == 0.0
+    assert not decay & no_decay and len(decay | no_decay) == len(list(model.parameters()))
+    owner = {id(p): (type(mod), name) for mod in model.modules() for name, p in mod.named_parameters(recurse=False)}
+    for pid in decay:
+        kind, name = owner[pid]
+        assert (issubclass(kind, torch.nn.Linear) and name == "weight") or name == "in_proj_weight", (kind, name)
+    for pid in no_decay:
+        kind, name = owner[pid]
+        assert name == "bias" or kind in (torch.nn.LayerNorm, torch.nn.Embedding) or not name.endswith("weight"), (
+            kind, name)
+    assert id(model.decoder.m_emb) in no_decay and id(model.type_emb.weight) in no_decay
+    assert id(model.encoder[0].attn.in_proj_weight) in decay and id(model.encoder[0].norm1.weight) in no_decay
+
+
+def test_warmup_then_cosine_by_hand() -> None:
+    f = WarmupCosine(warmup=4, total=14, floor=0.1)
+    assert [f(s) for s in range(4)] == pytest.approx([0.2, 0.4, 0.6, 0.8])
+    assert f(4) == pytest.approx(1.0)
+    assert f(9) == pytest.approx(0.1 + 0.9 * 0.5)  # half way through the cosine
+    assert f(14) == pytest.approx(0.1) and f(100) == pytest.approx(0.1)
+
+
+def test_overrides_reach_the_right_config_and_reject_unknown_keys() -> None:
+    m, t = apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"dim": 32, "lr": 5e-4, "train.epochs": 3,
+                                                                     "features.num_ref_lines": 4})
+    assert (m.dim, t.lr, t.epochs, m.features.num_ref_lines) == (32, 5e-4, 3, 4)
+    with pytest.raises(DataError, match="unknown setting"):
+        apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"colour": 1})
+    with pytest.raises(DataError, match="must be an integer"):
+        apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"epochs": 2.5})
+
+
+# ----------------------------------------------------------------------------- checkpoint files
+def _sample_checkpoint() -> dict[str, Any]:
+    return {"epoch": 2, "global_step": 7, "state_dict": {"w": torch.randn(3, 4), "n": torch.tensor(5)},
+            "optimizer_states": [{"state": {0: {"step": torch.tensor(7.0), "exp_avg": torch.ones(2)}},
+                                  "param_groups": [{"lr": 1e-3, "betas": (0.9, 0.999), "params": [0]}]}],
+            "loops": {"fit_loop": {"nested": [1, 2.5, None, True, "x"]}}, "odd": {"__tensor__": "not a marker"},
+            "path": Path("/tmp/x"), "inf": float("inf")}
+
+
+def test_checkpoint_round_trip_keeps_types(tmp_path: Path) -> None:
+    ckpt = _sample_checkpoint()
+    save_checkpoint_dir(ckpt, tmp_path / "a.ckpt")
+    back = load_checkpoint_dir(tmp_path / "a.ckpt")
+    assert torch.equal(back["state_dict"]["w"], ckpt["state_dict"]["w"])
+    assert back["state_dict"]["n"].dtype == torch.int64
+    state = back["optimizer_states"][0]
+    assert list(state["state"]) == [0] and torch.equal(state["state"][0]["exp_avg"], torch.ones(2))
+    assert state["param_groups"][0]["betas"] == (0.9, 0.999)
+    assert back["loops"] == ckpt["loops"] and back["odd"] == {"__tensor__": "not a marker"}
+    assert back["path"] == Path("/tmp/x") and back["inf"] == float("inf")
+    # overwriting in place is atomic too and leaves no temporaries
+    save_checkpoint_dir({**ckpt, "global_step": 8}, tmp_path / "a.ckpt")
+    assert load_checkpoint_dir(tmp_path / "a.ckpt")["global_step"] == 8
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.ckpt"]
+    with pytest.raises(CheckpointError, match="cannot store"):
+        save_checkpoint_dir({"fn": object()}, tmp_path / "b.ckpt")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.ckpt"]
+
+
+def test_corrupted_truncated_or_missing_checkpoints_raise(tmp_path: Path) -> None:
+    save_checkpoint_dir(_sample_checkpoint(), tmp_path / "c.ckpt")
+    tensors = tmp_path / "c.ckpt" / "tensors.safetensors"
+    data = bytearray(tensors.read_bytes())
+    data[-3] ^= 0xFF
+    tensors.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        load_checkpoint_dir(tmp_path / "c.ckpt")
+    tensors.write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(CheckpointError, match="corrupted or truncated"):
+        load_checkpoint_dir(tmp_path / "c.ckpt")
+    (tmp_path / "c.ckpt" / "state.json").write_text('{"format": "diffplan-checkpoint/1", "checkp')
+    with pytest.raises(CheckpointError, match="corrupted checkpoint state"):
+        load_checkpoint_dir(tmp_path / "c.ckpt")
+    with pytest.raises(CheckpointError, match="not a checkpoint"):
+        load_checkpoint_dir(tmp_path / "missing.ckpt")
+
+    cfg = PlannerModelConfig(dim=32, heads=4, encoder_layers=1, decoder_layers=1, num_modes=2, fourier_bands=4)
+    weights = save_weights(tmp_path / "model.safetensors", PlannerModel(cfg).state_dict(), cfg)
+    good = weights.read_bytes()
+    weights.write_bytes(good[: len(good) - 100])
+    with pytest.raises(CheckpointError, match="corrupted or truncated"):
+        load_weights(weights)
+    flipped = bytearray(good)
+    flipped[-1] ^= 0x01
+    weights.write_bytes(bytes(flipped))
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        load_weights(weights)
+    with pytest.raises(CheckpointError, match="no such weights file"):
+        load_weights(tmp_path / "nothing")
+
+
+def test_loading_never_unpickles(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfg = PlannerModelConfig(dim=32, heads=4, encoder_layers=1, decoder_layers=1, num_modes=2, fourier_bands=4)
+    save_checkpoint_dir(_sample_checkpoint(), tmp_path / "d.ckpt")
+    save_weights(tmp_path / "model.safetensors", PlannerModel(cfg).state_dict(), cfg)
+
+    def refuse(*args: object, **kw: object) -> None:
+        raise AssertionError("unpickling attempted")
+
+    for mod, name in ((pickle, "load"), (pickle, "loads"), (pickle, "Unpickler"), (torch, "load")):
+        monkeypatch.setattr(mod, name, refuse)
+    assert load_checkpoint_dir(tmp_path / "d.ckpt")["global_step"] == 7
+    weights, back = load_weights(tmp_path / "model.safetensors")
+    assert back == cfg and set(weights) == set(PlannerModel(cfg).state_dict())
+
+
+def test_latest_checkpoint_ignores_leftovers_of_a_killed_save(tmp_path: Path) -> None:
+    for step in (4, 12, 8):
+        save_checkpoint_dir({"global_step": step}, tmp_path / f"step={step:08d}.ckpt")
+    (tmp_path / ".step=00000016.ckpt.tmp-1234abcd").mkdir()  # what a kill during a save leaves
+    assert latest_checkpoint(tmp_path) == tmp_path / "step=00000012.ckpt"
+    # a kill between the two renames of an overwrite leaves the previous version as .old: restored
+    (tmp_path / "step=00000012.ckpt").rename(tmp_path / ".step=00000012.ckpt.old-9f9f9f9f")
+    assert remove_stale_temporaries(tmp_path) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step=00000004.ckpt", "step=00000008.ckpt",
+                                                          "step=00000012.ckpt"]
+    assert latest_checkpoint(tmp_path / "nope") is None
+
+
+# ----------------------------------------------------------------------------- training end to end
+def test_cli_trains_end_to_end_and_writes_safetensors_and_json(cache: Path, tmp_path: Path,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    args = ["train", "--preset", "tiny", "--data", str(cache), "-o", str(run), "--epochs", "1", "--max-steps", "3",
+            "--batch-size", "8", "--checkpoint-every", "2", "--no-progress", "--set", "dim=32",
+            "--set", "fourier_bands=8"]
+    assert main(args) == 0
+    assert "trained 3 steps" in capsys.readouterr().out
+    config = json.loads((run / "config.json").read_text())
+    manifest = json.loads((cache / "manifest.json").read_text())
+    assert config["model"]["features"] == manifest["options"]["features"]  # the planner rebuilds these
+    assert config["model"]["dim"] == 32 and config["result"]["global_step"] == 3
+    weights, cfg = load_weights(run)
+    assert cfg.features == FEATURES and cfg.dim == 32
+    PlannerModel(cfg).load_state_dict(weights, strict=True)
+    ckpt = latest_checkpoint(run / "checkpoints")
+    assert ckpt is not None and ckpt.name == "step=00000002.ckpt"
+    assert sorted(p.name for p in ckpt.iterdir()) == ["state.json", "tensors.safetensors"]
+    weights_ckpt, cfg_ckpt = load_weights(ckpt)  # a training checkpoint serves the planner as well
+    assert cfg_ckpt == cfg and set(weights_ckpt) == set(weights)
+    header = (next((run / "logs").glob("version_*")) / "metrics.csv").read_text().splitlines()[0]
+    assert "train/total_epoch" in header
+    # the run exists: without --resume it is refused with one clear line
+    assert main(args) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert main(["train", "--data", str(tmp_path / "none"), "-o", str(tmp_path / "r2")]) == 2
+    assert "no such feature cache" in capsys.readouterr().err
+
+
+KILL_SCRIPT = textwrap.dedent("""
+    import os, signal, sys
+    from pathlib import Path
+    from lightning.pytorch.callbacks import Callback
+    from diffplan.training.train import train
+
+    class KillAtStep(Callback):
+        def on_train_batch_end(self, trainer, *args):
+            if trainer.global_step == 5:
+                os.kill(os.getpid(), signal.SIGKILL)  # no clean-up of any kind
+
+    overrides = {overrides}
+    train("tiny", Path(sys.argv[1]), Path(sys.argv[2]), overrides, progress=False, callbacks=[KillAtStep()])
+""")
+
+
+class _Capture(Callback):
+    """What the resumed run starts from."""
+
+    def __init__(self) -> None:
+        self.step = -1
+        self.optimizer: dict[str, Any] = {}
+        self.weights: dict[str, torch.Tensor] = {}
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.step = trainer.global_step
+        self.optimizer = copy.deepcopy(trainer.optimizers[0].state_dict())  # live tensors change later
+        self.weights = {k: v.clone() for k, v in pl_module.state_dict().items()}
+
+
+@pytest.fixture(scope="module")
+def killed_run(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    run = tmp_path_factory.mktemp("killed") / "run"
+    overrides = {**SMALL, "epochs": 3, "max_steps": 8, "checkpoint_every": 2}
+    script = run.parent / "kill.py"
+    script.write_text(KILL_SCRIPT.replace("{overrides}", repr(overrides)))
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    proc = subprocess.run([sys.executable, str(script), str(cache), str(run)], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == -9, proc.stderr[-2000:]
+    return run, overrides
+
+
+def test_resume_after_kill_continues_from_the_last_checkpoint(cache: Path,
+                                                              killed_run: tuple[Path, dict[str, Any]]) -> None:
+    run, overrides = killed_run
+    assert not (run / "model.safetensors").exists()  # the killed run never finished
+    last = latest_checkpoint(run / "checkpoints")
+    assert last is not None and last.name == "step=00000004.ckpt"
+    saved = load_checkpoint_dir(last)
+    with pytest.raises(DiffplanError, match="different train config"):
+        train("tiny", cache, run, {**overrides, "lr": 1e-4}, resume=True, progress=False)
+    cap = _Capture()
+    result = train("tiny", cache, run, overrides, resume=True, progress=False, callbacks=[cap])
+    assert result.resumed_from == last
+    # same step counter, same optimizer state, same weights as the checkpoint
+    assert cap.step == saved["global_step"] == 4
+    opt_saved = saved["optimizer_states"][0]
+    assert set(cap.optimizer["state"]) == set(opt_saved["state"])
+    for k, st in opt_saved["state"].items():
+        for name in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(cap.optimizer["state"][k][name], st[name]), (k, name)
+    assert cap.optimizer["param_groups"][0]["lr"] == pytest.approx(opt_saved["param_groups"][0]["lr"])
+    for k, v in saved["state_dict"].items():
+        assert torch.equal(cap.weights[k], v), k
+    assert result.global_step == 8 and (run / "model.safetensors").is_file()
+
+
+def test_a_corrupted_checkpoint_stops_resume_with_a_clear_error(cache: Path,
+                                                                killed_run: tuple[Path, dict[str, Any]],
+                                                                tmp_path: Path) -> None:
+    run, overrides = killed_run
+    last = latest_checkpoint(run / "checkpoints")
+    assert last is not None
+    tensors = last / "tensors.safetensors"
+    tensors.write_bytes(tensors.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="checksum mismatch"):
+        train("tiny", cache, run, overrides, resume=True, progress=False)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_asking_for_a_missing_gpu_is_one_clear_error_and_leaves_no_run(cache: Path, tmp_path: Path) -> None:
+    with pytest.raises(DiffplanError, match="cannot set up training on accelerator='gpu'"):
+        train("tiny", cache, tmp_path / "run", SMALL, accelerator="gpu", progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_module_plug_points_for_the_llm_and_the_optimizer() -> None:
+    """``semantic`` feeds F_sem from the scene encoding; ``refine`` replaces the target trajectory."""
+    import numpy as np
+
+    from diffplan.features.batch import collate
+    from diffplan.model.losses import Refinement
+    from diffplan.training.module import PlannerModule
+    from tests.model.synthetic import random_features
+
+    model_cfg, train_cfg = apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {**SMALL, "semantic_dim": 128})
+    module = PlannerModule(model_cfg.to_dict(), train_cfg.to_dict()).eval()
+    batch = collate([random_features(np.random.default_rng(i)) for i in range(2)])
+    seen: dict[str, Any] = {}
+
+    def semantic(b: Any, scene: Any) -> tuple[torch.Tensor, torch.Tensor]:
+        seen["tokens"] = scene.tokens.shape
+        return torch.ones(2, 1, 128), torch.ones(2, 1, dtype=torch.bool)
+
+    def refine(traj: torch.Tensor, out: Any, b: Any) -> Refinement:
+        seen["init"] = traj
+        return Refinement(b.ego_future.clone(), torch.tensor(2.0))
+
+    module.semantic, module.refine = semantic, refine
+    with torch.no_grad():
+        out, loss = module.losses(batch)
+        direct = module.model(batch, semantic=torch.ones(2, 1, 128))
+    assert seen["tokens"][0] == 2 and seen["init"].shape == (2, 80, 4)
+    assert torch.equal(out.best, direct.best)
+    assert float(loss.plan) == 0.0 and float(loss.cost) == 2.0
