@@ -17,7 +17,7 @@ from diffplan.deploy.dds import LATCHED_QOS, Bus
 from diffplan.planning.interface import PlannerInput
 from diffplan.planning.log_replay import LogReplayPlanner
 from diffplan.scenario.datatypes import Scenario
-from diffplan.sim.simulator import SimConfig, SimWorld, _history_input
+from diffplan.sim.simulator import SimConfig, SimWorld, history_input
 
 
 def wait_for(pred: Callable[[], bool], timeout_s: float, step_s: float = 0.05) -> bool:
@@ -51,7 +51,7 @@ def log_replay_inputs(scenario: Scenario, steps: int) -> list[PlannerInput]:
     observations = [world.observe(states[0])]
     out = []
     for _ in range(steps):
-        inp = _history_input(world, states, observations)
+        inp = history_input(world, states, observations)
         out.append(inp)
         states.append(world.step(states[-1], planner.compute_trajectory(inp)))
         observations.append(world.observe(states[-1]))

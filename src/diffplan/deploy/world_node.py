@@ -49,7 +49,7 @@ from diffplan.planning.interface import MIN_TRAJECTORY_STEPS, Trajectory
 from diffplan.scenario.datatypes import DT, FUTURE_STEPS, AgentTracks, Scenario
 from diffplan.sim.controller import BicycleState
 from diffplan.sim.datatypes import EgoStates, SimulationLog
-from diffplan.sim.simulator import SimConfig, SimState, SimWorld, _concat_tracks, _history_input, ego_to_states
+from diffplan.sim.simulator import SimConfig, SimState, SimWorld, concat_tracks, ego_to_states, history_input
 
 log = logging.getLogger("diffplan.deploy.world")
 
@@ -156,7 +156,7 @@ class WorldNode:
     # ------------------------------------------------------------------ messages
     def _publish_state(self, episode: int, world: SimWorld, states: list[SimState],
                        observations: list[AgentTracks]) -> None:
-        inp = _history_input(world, states, observations)
+        inp = history_input(world, states, observations)
         sid = world.scenario.id
         now = time.time_ns()
         self.ego_out.write(msg.encode_ego_state(self.ego_out.next_meta(now), episode, sid, inp.iteration,
@@ -284,7 +284,7 @@ class WorldNode:
         stats.rejected = self.trajectories.rejected + self.status.rejected
         self.trajectories.rejected, self.status.rejected = Counter(), Counter()
         sim_log = SimulationLog(scenario=scenario, timestamps=np.arange(len(states), dtype=np.float64) * DT,
-                                ego=ego_to_states([s.ego for s in states]), agents=_concat_tracks(observations),
+                                ego=ego_to_states([s.ego for s in states]), agents=concat_tracks(observations),
                                 vehicle=sim_cfg.vehicle, mode=sim_cfg.mode, planner="sil")
         log.info("episode %d %s: %s after %d steps (%.1f s wall)%s", episode, scenario.id, stats.end, stats.steps,
                  stats.wall_s, f": {stats.detail}" if stats.detail else "")

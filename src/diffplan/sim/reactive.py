@@ -14,11 +14,12 @@ appearing later in the log are spawned then (nuPlan drops them), and cyclists re
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import NDArray
 
-from diffplan.geometry import arc_length, dedupe_polyline, interpolate_pose, project_to_polyline
+from diffplan.geometry import arc_length, dedupe_polyline, project_to_polyline
 from diffplan.scenario.datatypes import AgentType, LightState, Scenario
 from diffplan.scenario.mapmatch import match_path
 from diffplan.sim.idm import IDMParams, idm_step
@@ -27,6 +28,7 @@ FloatArray = NDArray[np.float64]
 
 NOT_SPAWNED, ACTIVE, REMOVED = 0, 1, 2
 PATH_EXTENSION_M = 60.0
+LOOK_AHEAD_M = 80.0  # obstacles farther than this cannot lead
 MIN_TRAVEL_M = 1.0  # vehicles that move less replay the log (parked, or waiting the whole window)
 
 
@@ -48,14 +50,42 @@ class AgentPath:
     width: float
     v0: float
 
+    @cached_property
+    def seg_heading(self) -> FloatArray:
+        d = np.diff(self.xy, axis=0)
+        return np.arctan2(d[:, 1], d[:, 0])
+
+    @cached_property
+    def lane_entries(self) -> tuple[tuple[float, str], ...]:
+        """(arc length, lane id) where the path enters each matched lane after its first."""
+        out = []
+        for k in range(1, len(self.lane)):
+            lane = self.lane[k]
+            if lane is not None and lane != self.lane[k - 1]:
+                out.append((float(self.s[k]), lane))
+        return tuple(out)
+
+    def index(self, s: float) -> int:
+        """The segment holding arc length ``s`` (clamped to the path)."""
+        return int(np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2))
+
+    def pose(self, s: float) -> FloatArray:
+        s = min(max(s, 0.0), float(self.s[-1]))
+        k = self.index(s)
+        f = (s - self.s[k]) / max(self.s[k + 1] - self.s[k], 1e-9)
+        xy = self.xy[k] + f * (self.xy[k + 1] - self.xy[k])
+        return np.array([xy[0], xy[1], self.seg_heading[k]])
+
 
 @dataclass(frozen=True, eq=False)
 class ReactiveState:
-    """progress (M,) along each path, speed (M,), status (M,) NOT_SPAWNED / ACTIVE / REMOVED."""
+    """progress (M,) along each path, speed (M,), status (M,) NOT_SPAWNED / ACTIVE / REMOVED, and
+    poses (M, 3) x, y, heading at the progress (meaningful where ACTIVE)."""
 
     progress: FloatArray
     speed: FloatArray
     status: NDArray[np.int8]
+    poses: FloatArray
 
 
 class ReactiveWorld:
@@ -81,13 +111,18 @@ class ReactiveWorld:
         m = len(self.paths)
         status = np.array([ACTIVE if p.spawn_step == self.scenario.current_step else NOT_SPAWNED
                            for p in self.paths], dtype=np.int8)
-        return ReactiveState(progress=np.zeros(m), speed=np.array([p.v0 for p in self.paths]), status=status)
+        progress = np.zeros(m)
+        return ReactiveState(progress=progress, speed=np.array([p.v0 for p in self.paths]), status=status,
+                             poses=self._poses(progress))
 
     def poses(self, state: ReactiveState) -> FloatArray:
         """(M, 3) x, y, heading of every path at its progress (valid only where ACTIVE)."""
+        return state.poses
+
+    def _poses(self, progress: FloatArray) -> FloatArray:
         out = np.zeros((len(self.paths), 3))
         for i, p in enumerate(self.paths):
-            out[i] = interpolate_pose(p.xy, np.array([state.progress[i]]))[0]
+            out[i] = p.pose(float(progress[i]))
         return out
 
     def step(self, state: ReactiveState, step: int, ego_box: tuple[FloatArray, float, float, float, float],
@@ -97,7 +132,7 @@ class ReactiveWorld:
         status = state.status.copy()
         progress, speed = state.progress.copy(), state.speed.copy()
         ego_xy, ego_l = ego_box[0], ego_box[2]
-        poses = self.poses(ReactiveState(progress, speed, status))
+        poses = state.poses
         far = np.hypot(poses[:, 0] - ego_xy[0], poses[:, 1] - ego_xy[1]) > self.cfg.radius
         status[(status == ACTIVE) & far] = REMOVED
         active = np.flatnonzero(status == ACTIVE)
@@ -107,7 +142,7 @@ class ReactiveWorld:
         for i, p in enumerate(self.paths):
             if status[i] == NOT_SPAWNED and p.spawn_step == step + 1:
                 status[i] = REMOVED if np.hypot(*(p.xy[0] - ego_xy)) < (p.length + ego_l) / 2 + 0.5 else ACTIVE
-        return ReactiveState(progress, speed, status)
+        return ReactiveState(progress, speed, status, self._poses(progress))
 
     def _advance(self, active: NDArray[np.intp], progress: FloatArray, speed: FloatArray, poses: FloatArray,
                  status: NDArray[np.int8], step: int, ego_box: tuple[FloatArray, float, float, float, float],
@@ -150,14 +185,18 @@ class ReactiveWorld:
         """(gap, leader speed along the path, target speed) for agent i."""
         p = self.paths[i]
         obs, owner = obstacles
-        idx = int(np.clip(np.searchsorted(p.s, s_i, side="right") - 1, 0, len(p.s) - 1))
+        idx = p.index(s_i)
         limit = p.speed_limit[idx]
         target = float(limit) if np.isfinite(limit) and limit > 0 else self.cfg.idm.target_velocity
         best_gap, best_v = p.s[-1] - s_i, 0.0  # free road: the rest of the path
-        near = (owner != i) & (np.hypot(obs[:, 0] - pose_i[0], obs[:, 1] - pose_i[1]) < 80.0)
+        near = (owner != i) & (np.hypot(obs[:, 0] - pose_i[0], obs[:, 1] - pose_i[1]) < LOOK_AHEAD_M)
         if near.any():
             o = obs[near]
-            s, d, h = project_to_polyline(o[:, :2], p.xy)
+            # only the stretch of path an obstacle ahead can be on
+            lo = max(idx - 1, 0)
+            hi = min(int(np.searchsorted(p.s, s_i + LOOK_AHEAD_M)) + 1, len(p.s) - 1)
+            s, d, h = project_to_polyline(o[:, :2], p.xy[lo:hi + 1])
+            s = s + p.s[lo]
             dh = o[:, 2] - h
             along = (np.abs(o[:, 3] * np.cos(dh)) + np.abs(o[:, 4] * np.sin(dh))) / 2
             across = (np.abs(o[:, 3] * np.sin(dh)) + np.abs(o[:, 4] * np.cos(dh))) / 2
@@ -179,17 +218,14 @@ class ReactiveWorld:
         if not lights.lane_ids:
             return None
         front = s_i + p.length / 2
-        cur = p.lane[int(np.clip(np.searchsorted(p.s, s_i, side="right") - 1, 0, len(p.s) - 1))]
-        for k in range(len(p.s)):
-            if p.s[k] <= front or p.lane[k] is None or p.lane[k] == cur:
+        cur = p.lane[p.index(s_i)]
+        for s_entry, lane in p.lane_entries:
+            if s_entry <= front or lane == cur:
                 continue
-            if k > 0 and p.lane[k] == p.lane[k - 1]:
-                continue
-            if p.s[k] - front > 60.0:
+            if s_entry - front > 60.0:
                 break
-            lane = p.lane[k]
-            if lane is not None and lights.state_at(lane, step) == LightState.RED:
-                return float(p.s[k])
+            if lights.state_at(lane, step) == LightState.RED:
+                return s_entry
         return None
 
 

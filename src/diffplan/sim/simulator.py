@@ -149,14 +149,14 @@ class SimWorld:
                                      vehicle=self.cfg.vehicle)
 
 
-def _concat_tracks(cols: list[AgentTracks]) -> AgentTracks:
+def concat_tracks(cols: list[AgentTracks]) -> AgentTracks:
     first = cols[0]
     kw = {f: np.concatenate([getattr(c, f) for c in cols], axis=1)
           for f in ("x", "y", "heading", "vx", "vy", "length", "width", "valid")}
     return AgentTracks(ids=first.ids, types=first.types, **kw)
 
 
-def _history_input(world: SimWorld, states: list[SimState], observations: list[AgentTracks]) -> PlannerInput:
+def history_input(world: SimWorld, states: list[SimState], observations: list[AgentTracks]) -> PlannerInput:
     """The planner's 2 s buffer: logged past before the simulation start, simulated after it."""
     h = world.cfg.history_steps
     k = len(states) - 1
@@ -174,7 +174,7 @@ def _history_input(world: SimWorld, states: list[SimState], observations: list[A
         agent_cols.append(world.scenario.tracks.select(world.other_rows).slice_time(lo, c))
     agent_cols += observations[max(0, k - h):]
     return PlannerInput(iteration=k, time_s=k * DT, ego_history=EgoStates.stack(ego_parts),
-                        agents=_concat_tracks(agent_cols), traffic_lights=world.lights(states[-1]))
+                        agents=concat_tracks(agent_cols), traffic_lights=world.lights(states[-1]))
 
 
 def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfig()) -> RunResult:
@@ -187,7 +187,7 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
     times: list[float] = []
     failure = ""
     for _ in range(world.steps):
-        inp = _history_input(world, states, observations)
+        inp = history_input(world, states, observations)
         t0 = time.perf_counter()
         try:
             traj = planner.compute_trajectory(inp).validate()
@@ -201,7 +201,7 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
         states.append(world.step(states[-1], traj))
         observations.append(world.observe(states[-1]))
     log = SimulationLog(scenario=scenario, timestamps=np.arange(len(states), dtype=np.float64) * DT,
-                        ego=ego_to_states([s.ego for s in states]), agents=_concat_tracks(observations),
+                        ego=ego_to_states([s.ego for s in states]), agents=concat_tracks(observations),
                         vehicle=cfg.vehicle, mode=cfg.mode, planner=planner.name)
     return RunResult(log=log, planner_ms=np.asarray(times), failure=failure)
 
