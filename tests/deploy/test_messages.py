@@ -15,7 +15,7 @@ from diffplan.errors import DataError
 from diffplan.planning.interface import PlannerInitialization, Trajectory
 from diffplan.scenario.datatypes import LaneMap, LightState
 from diffplan.sim.datatypes import VehicleParameters
-from diffplan.sim.simulator import SimConfig, SimWorld, _history_input
+from diffplan.sim.simulator import SimConfig, SimWorld, history_input
 from tests.deploy.conftest import free_road
 
 LIMITS = Limits()
@@ -30,7 +30,7 @@ def wire(msg: Any) -> Any:
 def planner_input() -> Any:
     world = SimWorld(free_road(), SimConfig(mode="reactive"))
     s0 = world.initial_state()
-    return _history_input(world, [s0], [world.observe(s0)])
+    return history_input(world, [s0], [world.observe(s0)])
 
 
 def meta(seq: int = 1, session: int = 7, stamp_ns: int | None = None) -> m.MsgMeta:

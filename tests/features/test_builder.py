@@ -20,7 +20,7 @@ from diffplan.features.snapshot import (
 from diffplan.geometry import to_global, wrap_angle
 from diffplan.planning.interface import PlannerInitialization, PlannerInput
 from diffplan.scenario.datatypes import AgentType, LaneMap, LightState, Scenario, TrafficLights
-from diffplan.sim.simulator import SimWorld, _history_input
+from diffplan.sim.simulator import SimWorld, history_input
 from tests.features.hand_scenes import DT, circle, log_of, path_track, straight, tracks
 from tests.scenes import road_scenario
 
@@ -133,7 +133,7 @@ def test_entry_points_agree_on_the_simulators_own_input() -> None:
     world = SimWorld(scn)
     world = SimWorld(scn, replace(world.cfg, vehicle=subject_vehicle(4.5, 2.0)))  # the tracks' box size
     state = world.initial_state()
-    inp = _history_input(world, [state], [world.observe(state)])
+    inp = history_input(world, [state], [world.observe(state)])
     from_sim = features_from_sim(world.initialization(), inp)
     assert_same_features(features_from_scenario(scn, "a0", scn.current_step), from_sim)
     assert from_sim.agent_valid[:, -1].sum() == 2 and int(from_sim.light_ahead) == LightState.RED

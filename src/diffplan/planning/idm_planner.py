@@ -100,7 +100,7 @@ class IDMPlanner(Planner):
         return Trajectory(poses=poses, speeds=speeds_out, start_pose=start)
 
     def _occupancy(self, inp: PlannerInput, center: NDArray[np.float64], path: Centerline
-                   ) -> tuple[list[shapely.Polygon], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
+                   ) -> tuple[NDArray[np.object_], NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_]]:
         assert self._init is not None
         a = inp.agents
         now = a.valid[:, -1]
@@ -118,9 +118,9 @@ class IDMPlanner(Planner):
                 speeds.append(0.0)
                 headings.append(0.0)
                 red.append(True)
-        return polys, np.asarray(speeds), np.asarray(headings), np.asarray(red, bool)
+        return np.array(polys, dtype=object), np.asarray(speeds), np.asarray(headings), np.asarray(red, bool)
 
-    def _leader(self, progress: float, ego_poly: shapely.Polygon, heading: float, objects: list[shapely.Polygon],
+    def _leader(self, progress: float, ego_poly: shapely.Polygon, heading: float, objects: NDArray[np.object_],
                 speeds: NDArray[np.float64], headings: NDArray[np.float64], is_red: NDArray[np.bool_]
                 ) -> tuple[float, float, float]:
         """(relative distance, leader speed along the ego heading, rear length) like nuPlan's."""
@@ -128,13 +128,14 @@ class IDMPlanner(Planner):
         end = self._path.length
         lo = min(max(progress, 0.0), end)
         hi = min(max(progress + self._target * self.cfg.samples * self.cfg.sample_interval, 0.0), end)
-        if hi - lo > 1e-3 and objects:
+        if hi - lo > 1e-3 and len(objects):
             corridor = substring(self._line, lo, hi).buffer(self._init.vehicle.width / 2, cap_style="square")
-            region = shapely.union_all([corridor, ego_poly])
-            hits = [k for k, p in enumerate(objects) if region.intersects(p)]
-            if hits:
-                dists = [ego_poly.distance(objects[k]) for k in hits]
-                k = hits[int(np.argmin(dists))]
+            # intersecting (corridor U ego footprint) == intersecting either; vectorised over objects
+            hit = shapely.intersects(corridor, objects) | shapely.intersects(ego_poly, objects)
+            if hit.any():
+                idx = np.flatnonzero(hit)
+                dists = shapely.distance(ego_poly, objects[idx])
+                k = int(idx[int(np.argmin(dists))])
                 v_lead = 0.0 if is_red[k] else float(speeds[k] * np.cos(wrap_angle(headings[k] - heading)))
-                return float(min(dists)), v_lead, 0.0
+                return float(dists.min()), v_lead, 0.0
         return end - progress, 0.0, self._init.vehicle.length / 2
