@@ -1,0 +1,51 @@
+"""Differentiable trajectory refinement: residuals -> objective -> LM solver -> ``nn.Module`` (SPEC §7)."""
+
+from diffplan.model.optimizer.layer import RefinementResult, TrajectoryRefiner, optimizer_cost
+from diffplan.model.optimizer.objective import Linearization, Objective
+from diffplan.model.optimizer.problem import EGO_LENGTH, EGO_WHEELBASE, EGO_WIDTH, RefinementProblem
+from diffplan.model.optimizer.residuals import (
+    GROUP_CATEGORIES,
+    GROUP_NAMES,
+    RESIDUAL_GROUPS,
+    Residual,
+    ResidualConfig,
+    Scene,
+    TrajectoryContext,
+)
+from diffplan.model.optimizer.solver import LMConfig, LMResult, levenberg_marquardt, solve_banded, solve_dense
+from diffplan.model.optimizer.weights import (
+    CATEGORIES,
+    CategoryFactors,
+    CategorySwitches,
+    CostWeightNet,
+    CostWeights,
+)
+
+__all__ = [
+    "CATEGORIES",
+    "EGO_LENGTH",
+    "EGO_WHEELBASE",
+    "EGO_WIDTH",
+    "GROUP_CATEGORIES",
+    "GROUP_NAMES",
+    "RESIDUAL_GROUPS",
+    "CategoryFactors",
+    "CategorySwitches",
+    "CostWeightNet",
+    "CostWeights",
+    "LMConfig",
+    "LMResult",
+    "Linearization",
+    "Objective",
+    "RefinementProblem",
+    "RefinementResult",
+    "Residual",
+    "ResidualConfig",
+    "Scene",
+    "TrajectoryContext",
+    "TrajectoryRefiner",
+    "levenberg_marquardt",
+    "optimizer_cost",
+    "solve_banded",
+    "solve_dense",
+]

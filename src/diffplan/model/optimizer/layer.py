@@ -1,0 +1,104 @@
+"""``TrajectoryRefiner``: the differentiable LM refinement as an ``nn.Module``, with fallback."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from diffplan.model.optimizer.objective import Objective
+from diffplan.model.optimizer.problem import RefinementProblem
+from diffplan.model.optimizer.residuals import RESIDUAL_GROUPS, ResidualConfig, Scene
+from diffplan.model.optimizer.solver import LMConfig, levenberg_marquardt
+from diffplan.model.optimizer.weights import CostWeights
+
+
+@dataclass(frozen=True)
+class RefinementResult:
+    """Output of one refinement.
+
+    Attributes:
+        trajectory: (B, T, 4) refined trajectory (the initial one where ``fell_back``).
+        cost_init: (B,) objective at the initial trajectory (no gradient).
+        cost_final: (B,) objective at ``trajectory``, differentiable w.r.t. it and the weights.
+        iterations: damped linear solves executed (shared by the batch).
+        fell_back: (B,) bool, scenes that returned their initial trajectory.
+        residual_dim: number of residual rows of the active groups (for normalising the cost).
+    """
+
+    trajectory: Tensor
+    cost_init: Tensor
+    cost_final: Tensor
+    iterations: int
+    fell_back: Tensor
+    residual_dim: int
+
+
+class TrajectoryRefiner(nn.Module):
+    """Refine initial ego trajectories by unrolled Levenberg-Marquardt (SPEC §7).
+
+    A scene falls back to its initial trajectory (through ``torch.where``, so gradients reach
+    the initial trajectory directly) when its inputs or its solution are not finite or the final
+    cost exceeds the initial one. Scenes with non-finite inputs are not optimised at all (they
+    are replaced by zeros inside the solve) so they cannot poison the rest of the batch.
+    ``num_calls``, ``num_scenes`` and ``num_fallbacks`` count forward calls, scenes and fallbacks.
+    """
+
+    def __init__(self, residual_config: ResidualConfig | None = None, lm_config: LMConfig | None = None,
+                 validate_inputs: bool = True) -> None:
+        super().__init__()
+        self.residual_config = residual_config or ResidualConfig()
+        self.lm_config = lm_config or LMConfig()
+        self.validate_inputs = validate_inputs
+        self.num_calls = 0
+        self.num_scenes = 0
+        self.num_fallbacks = 0
+
+    def build_objective(self, problem: RefinementProblem, weights: CostWeights,
+                        current: Tensor | None = None) -> Objective:
+        """The objective of ``problem`` with the enabled groups of ``weights``."""
+        scene = Scene.prepare(problem, self.residual_config, current=current)
+        groups = [cls() for cls, on in zip(RESIDUAL_GROUPS, weights.enabled) if on]
+        return Objective(scene, groups, weights.active(problem.batch_size).to(problem.init.dtype))
+
+    def forward(self, problem: RefinementProblem, weights: CostWeights) -> RefinementResult:
+        if self.validate_inputs:
+            problem.validate()
+        init = problem.init
+        bad_input = ~(
+            torch.isfinite(init).all(dim=(1, 2))
+            & torch.isfinite(problem.current).all(dim=1)
+            & torch.isfinite(weights.values).all(dim=1).expand(problem.batch_size)
+        )
+        safe_init = torch.where(bad_input[:, None, None], 0.0, init)
+        safe_current = torch.where(bad_input[:, None], 0.0, problem.current)
+        safe_weights = CostWeights(torch.where(torch.isfinite(weights.values), weights.values, 0.0), weights.enabled)
+        objective = self.build_objective(problem, safe_weights, current=safe_current)
+        lm = levenberg_marquardt(objective, safe_init, self.lm_config, frozen=bad_input)
+        cost_solution = lm.cost
+        fell_back = (
+            bad_input
+            | ~torch.isfinite(lm.solution).all(dim=(1, 2))
+            | ~torch.isfinite(cost_solution)
+            | (cost_solution.detach() > lm.cost_init)
+        )
+        trajectory = torch.where(fell_back[:, None, None], init, lm.solution)
+        cost_init = torch.where(bad_input, torch.nan, lm.cost_init)
+        cost_final = torch.where(fell_back, cost_init, cost_solution)
+        self.num_calls += 1
+        self.num_scenes += problem.batch_size
+        self.num_fallbacks += int(fell_back.sum())
+        return RefinementResult(trajectory=trajectory, cost_init=cost_init, cost_final=cost_final,
+                                iterations=lm.iterations, fell_back=fell_back, residual_dim=objective.dim)
+
+
+def optimizer_cost(result: RefinementResult) -> Tensor:
+    """L_cost (DIPP style): the weighted objective at the solution divided by the residual dimension.
+
+    Averaged over the scenes with a finite cost (a scalar; 0 when there is none).
+    """
+    cost = result.cost_final
+    finite = torch.isfinite(cost)
+    per_scene = torch.where(finite, cost, 0.0) / result.residual_dim
+    return per_scene.sum() / finite.sum().clamp(min=1)

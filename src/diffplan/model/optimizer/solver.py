@@ -1,0 +1,352 @@
+"""Levenberg-Marquardt with Theseus 0.2.3's semantics, on block-banded normal equations.
+
+The loop reproduces ``theseus.LevenbergMarquardt`` (``NonlinearLeastSquares._optimize_loop``,
+``LevenbergMarquardt._check_accept``, ``DenseSolver._apply_damping``) with
+``backward_mode="unroll"``:
+
+- error metric e = 1/2 ||W c||^2 per scene (``error_squared_norm_fn``);
+- damped system (A^T A + D) delta = A^T b with D = diag(lambda diag(A^T A) + eps) (ellipsoidal,
+  eps = ``damping_eps``) or lambda I; the step is ``step_size * delta``;
+- adaptive damping: rho = (e_prev - e_new) / (1/2 step^T (lambda diag(A^T A) step + A^T b))
+  (no eps in this diagonal); a scene rejects when rho <= ``damping_accept`` (a NaN rho accepts),
+  lambda is multiplied by ``up_damping_ratio`` on reject and divided by ``down_damping_ratio``
+  otherwise, clamped to [1e-7, 1e7]; rejected scenes keep their variables;
+- if every scene rejects, the iteration is retried without counting it, at most
+  ``max_all_reject_attempts - 1`` times in a row, after which the loop stops;
+- convergence after each counted iteration: all scenes when the batch mean of e is below
+  ``abs_err_tolerance``, else per scene |e_prev - e_new| < abs_err_tolerance or the relative change
+  < ``rel_err_tolerance``. Converged scenes are frozen (their steps are ignored), so a scene that
+  rejects a step while others accept is frozen from then on (its error did not change). The loop
+  stops when all scenes have converged or after ``max_iterations`` counted iterations.
+
+Damping and acceptance carry no gradient; every executed step stays in the autograd graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+from torch.autograd.function import once_differentiable
+
+from diffplan.model.optimizer.objective import Linearization, Objective
+
+_MIN_DAMPING = 1.0e-7
+_MAX_DAMPING = 1.0e7
+
+
+@dataclass(frozen=True)
+class LMConfig:
+    """Solver options; the paper's values (SPEC §7) mapped onto Theseus's option names.
+
+    ``damping_eps`` is the paper's "stability constant" 1e-6: Theseus's ``damping_eps`` added to
+    the ellipsoidal damping diagonal. ``linear_solver`` picks the banded block-Cholesky solve
+    or a dense Cholesky; ``"auto"`` uses the dense one for batches up to ``dense_max_batch``,
+    where it measured faster (benchmarks/trajopt.py). Both give the same answer.
+    """
+
+    max_iterations: int = 5
+    step_size: float = 0.2
+    abs_err_tolerance: float = 1e-3
+    rel_err_tolerance: float = 1e-8
+    damping: float = 0.1
+    adaptive_damping: bool = True
+    ellipsoidal_damping: bool = True
+    damping_eps: float = 1e-6
+    damping_accept: float = 0.1
+    up_damping_ratio: float = 11.0
+    down_damping_ratio: float = 9.0
+    max_all_reject_attempts: int = 3
+    linear_solver: Literal["auto", "banded", "dense"] = "auto"
+    dense_max_batch: int = 4
+    steps_per_block: int = 2
+
+
+@dataclass(frozen=True)
+class LMResult:
+    solution: Tensor  # (B, T, 4), in the autograd graph
+    cost: Tensor  # (B,) error metric at the solution, in the autograd graph
+    cost_init: Tensor  # (B,) detached
+    iterations: int  # damped linear solves executed (retries of all-rejected steps included)
+    converged: Tensor  # (B,) bool
+    damping: Tensor  # (B,) final damping
+
+
+def damp(lin: Linearization, damping: Tensor | float, ellipsoidal: bool, eps: float) -> Tensor:
+    """The band of A^T A + D (see the module docstring)."""
+    hessian = lin.hessian
+    lam = torch.as_tensor(damping, dtype=hessian.dtype, device=hessian.device).reshape(-1, 1, 1)
+    if ellipsoidal:
+        added = lam * lin.diagonal() + eps
+    else:
+        added = lam.expand(hessian.shape[0], hessian.shape[1], 4)
+    diag_block = hessian[:, :, 0] + torch.diag_embed(added)
+    return torch.cat([diag_block[:, :, None], hessian[:, :, 1:]], dim=2)
+
+
+@lru_cache(maxsize=64)
+def _scatter_plan(horizon: int, steps: int, device: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Index maps from the flattened band (T, 3, 4, 4) into diagonal blocks D and upper blocks C.
+
+    The variables are grouped ``steps`` time steps per block (block size 4 * steps); with a band
+    of two steps, ``steps >= 2`` makes the matrix block-tridiagonal.
+    """
+    size = 4 * steps
+    i, d, r, c = torch.meshgrid(torch.arange(horizon), torch.arange(3), torch.arange(4), torch.arange(4),
+                                indexing="ij")
+    src = torch.arange(horizon * 3 * 16).reshape(horizon, 3, 4, 4)
+    keep = i + d < horizon
+    i, d, r, c, src = i[keep], d[keep], r[keep], c[keep], src[keep]
+    row, col = 4 * i + r, 4 * (i + d) + c
+    bi, bj = row // size, col // size
+    same = bi == bj
+    # diagonal blocks: the entry and, for off-diagonal band blocks, its transpose
+    d_dst = torch.cat([bi[same] * size * size + (row[same] % size) * size + col[same] % size,
+                       bi[same & (d > 0)] * size * size + (col[same & (d > 0)] % size) * size
+                       + row[same & (d > 0)] % size])
+    d_src = torch.cat([src[same], src[same & (d > 0)]])
+    up = ~same
+    c_dst = bi[up] * size * size + (row[up] % size) * size + col[up] % size
+    c_src = src[up]
+    dev = torch.device(device)
+    return d_dst.to(dev), d_src.to(dev), c_dst.to(dev), c_src.to(dev)
+
+
+def band_to_blocks(band: Tensor, steps: int) -> tuple[Tensor, Tensor]:
+    """Band (B, T, 3, 4, 4) -> diagonal blocks (B, nb, n, n) and upper blocks (B, nb - 1, n, n).
+
+    T must be a multiple of ``steps``; n = 4 * steps.
+    """
+    b, horizon = band.shape[:2]
+    if horizon % steps:
+        raise ValueError(f"horizon {horizon} is not a multiple of steps_per_block {steps}")
+    if steps == 2:
+        return _pair_blocks(band)
+    nb, size = horizon // steps, 4 * steps
+    d_dst, d_src, c_dst, c_src = _scatter_plan(horizon, steps, str(band.device))
+    flat = band.reshape(b, -1)
+    diag = flat.new_zeros(b, nb * size * size).index_copy(1, d_dst, flat[:, d_src])
+    upper = flat.new_zeros(b, max(nb - 1, 0) * size * size).index_copy(1, c_dst, flat[:, c_src])
+    return diag.view(b, nb, size, size), upper.view(b, max(nb - 1, 0), size, size)
+
+
+def _pair_blocks(band: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`band_to_blocks` for two steps per block, by concatenating views (no index maps)."""
+    d0, d1, d2 = band[:, :, 0], band[:, :, 1], band[:, :, 2]
+    diag = torch.cat([torch.cat([d0[:, 0::2], d1[:, 0::2]], -1), torch.cat([d1[:, 0::2].mT, d0[:, 1::2]], -1)], -2)
+    # block (k, k + 1): rows 2k, 2k + 1 and columns 2k + 2, 2k + 3
+    top = torch.cat([d2[:, 0:-2:2], torch.zeros_like(d2[:, 0:-2:2])], -1)
+    upper = torch.cat([top, torch.cat([d1[:, 1::2], d2[:, 1::2]], -1)[:, :-1]], -2)
+    return diag, upper
+
+
+def band_to_dense(band: Tensor) -> Tensor:
+    """Band (B, T, 3, 4, 4) -> the dense symmetric matrix (B, 4T, 4T)."""
+    diag, _ = band_to_blocks(band, band.shape[1])
+    return diag[:, 0]
+
+
+def _pad_band(band: Tensor, steps: int) -> Tensor:
+    """Pad the band to a multiple of ``steps`` with identity blocks (their unknowns solve to 0)."""
+    b, horizon = band.shape[:2]
+    extra = (-horizon) % steps
+    if not extra:
+        return band
+    pad = band.new_zeros(b, extra, 3, 4, 4)
+    pad[:, :, 0] = torch.eye(4, dtype=band.dtype, device=band.device)
+    return torch.cat([band, pad], dim=1)
+
+
+@dataclass(frozen=True)
+class _Factor:
+    """Block Cholesky H = L L^T of the block-tridiagonal matrix, for repeated solves.
+
+    With several blocks it keeps inv(L_k) and M_k^T = inv(L_k) C_k, so that both substitutions
+    are pure batched matrix products (LAPACK calls loop over the batch; products do not). Blocks
+    are kept as separate contiguous tensors: products of strided slices copy. With a single
+    block (the dense solver) it keeps L and uses ``torch.cholesky_solve``.
+    """
+
+    lower: list[Tensor]  # nb x (B, n, n): [L_0] for one block, else inv(L_k)
+    coupling: list[Tensor]  # (nb - 1) x (B, n, n)
+    horizon: int
+
+    @staticmethod
+    def of(band: Tensor, steps: int) -> _Factor:
+        horizon = band.shape[1]
+        diag, upper = band_to_blocks(_pad_band(band, steps), steps)
+        b, nb, size = diag.shape[:3]
+        diags = diag.transpose(0, 1).contiguous().unbind(0)
+        uppers = upper.transpose(0, 1).contiguous().unbind(0)
+        if nb == 1:
+            return _Factor([torch.linalg.cholesky_ex(diags[0])[0]], [], horizon)
+        eye = torch.eye(size, dtype=band.dtype, device=band.device).expand(b, size, size)
+        inv_lower: list[Tensor] = []
+        coupling: list[Tensor] = []
+        for k in range(nb):
+            block = diags[k] if not k else diags[k] - coupling[k - 1].mT @ coupling[k - 1]
+            lower = torch.linalg.cholesky_ex(block)[0]
+            inv_lower.append(torch.linalg.solve_triangular(lower, eye, upper=False))
+            if k + 1 < nb:
+                coupling.append(inv_lower[k] @ uppers[k])
+        return _Factor(inv_lower, coupling, horizon)
+
+    def solve(self, rhs: Tensor) -> Tensor:
+        """x (B, T, 4) with H x = rhs (B, T, 4)."""
+        nb = len(self.lower)
+        b, size = self.lower[0].shape[:2]
+        padded = torch.cat([rhs, rhs.new_zeros(b, nb * size // 4 - rhs.shape[1], 4)], dim=1)
+        if nb == 1:
+            x = torch.cholesky_solve(padded.reshape(b, size, 1), self.lower[0])
+            return x.reshape(b, -1, 4)[:, : self.horizon]
+        vec = padded.reshape(b, nb, size).transpose(0, 1).contiguous()[..., None].unbind(0)
+        ys: list[Tensor] = []
+        for k in range(nb):
+            rhs_k = vec[k] if not k else vec[k] - self.coupling[k - 1].mT @ ys[k - 1]
+            ys.append(self.lower[k] @ rhs_k)
+        xs: list[Tensor] = [ys[-1]] * nb
+        for k in range(nb - 1, -1, -1):
+            rhs_k = ys[k] if k == nb - 1 else ys[k] - self.coupling[k] @ xs[k + 1]
+            xs[k] = self.lower[k].mT @ rhs_k
+        return torch.cat(xs, dim=1).reshape(b, -1, 4)[:, : self.horizon]
+
+
+class _SPDBandSolve(torch.autograd.Function):
+    """x = H^-1 rhs for the symmetric band H; the backward reuses the factor.
+
+    With x = H^-1 r: dL/dr = g = H^-1 dL/dx and dL/dH = -g x^T. A band block (i, i + d), d > 0,
+    stands for both (i, i + d) and its transpose, so its gradient is -(g_i x_{i+d}^T + x_i g_{i+d}^T);
+    a diagonal block gets the symmetric part -(g_i x_i^T + x_i g_i^T)/2, as autograd through
+    ``torch.linalg.cholesky`` gives.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, band: Tensor, rhs: Tensor, steps: int) -> Tensor:
+        factor = _Factor.of(band.detach(), steps)
+        x = factor.solve(rhs.detach())
+        ctx.factor = factor
+        ctx.save_for_backward(x)
+        return x
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad_x: Tensor) -> tuple[Tensor, Tensor, None]:
+        (x,) = ctx.saved_tensors
+        g = ctx.factor.solve(grad_x)
+        horizon = x.shape[1]
+        grad_band = x.new_zeros(*x.shape[:2], 3, 4, 4)
+        outer = g[..., :, None] * x[..., None, :]
+        grad_band[:, :, 0] = -0.5 * (outer + outer.mT)
+        for d in (1, 2):
+            if horizon > d:
+                grad_band[:, : horizon - d, d] = -(g[:, :-d, :, None] * x[:, d:, None, :]
+                                                   + x[:, :-d, :, None] * g[:, d:, None, :])
+        return grad_band, g, None
+
+
+def solve_banded(band: Tensor, rhs: Tensor, steps_per_block: int = 2) -> Tensor:
+    """Solve H x = rhs for SPD block-banded H by block-tridiagonal Cholesky (differentiable).
+
+    Args:
+        band: (B, T, 3, 4, 4) as in :class:`Linearization`.
+        rhs: (B, T, 4).
+        steps_per_block: time steps per block (>= 2 so that the band stays block-tridiagonal).
+    Returns:
+        (B, T, 4).
+    """
+    if steps_per_block < 2:
+        raise ValueError("steps_per_block must be >= 2 for a band of two steps")
+    out: Tensor = _SPDBandSolve.apply(band, rhs, steps_per_block)
+    return out
+
+
+def solve_dense(band: Tensor, rhs: Tensor) -> Tensor:
+    """The same system by one dense Cholesky of the assembled (B, 4T, 4T) matrix (differentiable)."""
+    out: Tensor = _SPDBandSolve.apply(band, rhs, band.shape[1])
+    return out
+
+
+def _solve(band: Tensor, rhs: Tensor, config: LMConfig) -> Tensor:
+    dense = config.linear_solver == "dense" or (
+        config.linear_solver == "auto" and band.shape[0] <= config.dense_max_batch
+    )
+    return solve_dense(band, rhs) if dense else solve_banded(band, rhs, config.steps_per_block)
+
+
+@torch.no_grad()
+def _reject(lin: Linearization, step: Tensor, err: Tensor, prev_err: Tensor, damping: Tensor,
+            config: LMConfig) -> tuple[Tensor, Tensor]:
+    """Theseus's ``_check_accept``: (reject mask (B,), updated damping (B,))."""
+    scale = damping.view(-1, 1, 1) * lin.diagonal() if config.ellipsoidal_damping else damping.view(-1, 1, 1)
+    predicted = (step * (scale * step + lin.atb)).sum(dim=(1, 2)) / 2
+    rho = (prev_err - err) / predicted
+    reject = rho <= config.damping_accept
+    damping = torch.where(reject, damping * config.up_damping_ratio, damping / config.down_damping_ratio)
+    return reject, damping.clamp(_MIN_DAMPING, _MAX_DAMPING)
+
+
+@torch.no_grad()
+def _converged(err: Tensor, prev_err: Tensor, frozen: Tensor, config: LMConfig) -> Tensor:
+    """Theseus's ``_check_convergence`` (the batch mean is taken over scenes not frozen from the start)."""
+    live = ~frozen
+    if bool((err[live].abs().mean() < config.abs_err_tolerance).item()):
+        return torch.ones_like(frozen)
+    change = prev_err - err
+    done = (change.abs() < config.abs_err_tolerance) | ((change / prev_err).abs() < config.rel_err_tolerance)
+    return done | frozen
+
+
+def levenberg_marquardt(objective: Objective, init: Tensor, config: LMConfig,
+                        frozen: Tensor | None = None) -> LMResult:
+    """Minimise ``objective`` from ``init`` (B, T, 4); ``frozen`` (B,) scenes are never updated.
+
+    Each step linearises at the trial point: its cost is the error Theseus evaluates to accept
+    or reject, and its Jacobians are the next linearisation wherever the step is accepted (a scene's
+    residuals depend only on its own variables, so selecting per scene is exact). The linearisation
+    the loop keeps stays at the current point of every scene: an all-rejected retry reuses it.
+    """
+    batch = init.shape[0]
+    frozen = torch.zeros(batch, dtype=torch.bool, device=init.device) if frozen is None else frozen
+    lin = objective.linearize(init)
+    cost = lin.cost  # at u, in the graph
+    prev_err = cost.detach()
+    cost_init = prev_err
+    damping = torch.full((batch,), config.damping, dtype=init.dtype, device=init.device)
+    converged = frozen.clone()
+    u = init
+    solves = it = attempts = 0
+    while it < config.max_iterations and not bool(frozen.all()):
+        damped = damp(lin, damping if config.adaptive_damping else config.damping, config.ellipsoidal_damping,
+                      config.damping_eps)
+        step = _solve(damped, lin.atb, config) * config.step_size
+        trial = torch.where(converged[:, None, None], u, u + step)
+        # after the last counted iteration no linearisation is needed, only the trial's cost
+        trial_lin = objective.linearize(trial) if it + 1 < config.max_iterations else None
+        trial_cost = objective.cost(trial) if trial_lin is None else trial_lin.cost
+        solves += 1
+        err = trial_cost.detach()
+        if config.adaptive_damping:
+            reject, damping = _reject(lin, step.detach(), err, prev_err, damping, config)
+            if bool(reject.all()):
+                attempts += 1
+                if attempts < config.max_all_reject_attempts:
+                    continue
+                err = prev_err
+            else:
+                u = torch.where(reject[:, None, None], u, trial)
+                cost = torch.where(reject, cost, trial_cost)
+                lin = lin if trial_lin is None else lin.where(reject, trial_lin)
+                err = torch.where(reject, prev_err, err)
+        else:
+            u, cost, lin = trial, trial_cost, lin if trial_lin is None else trial_lin
+        attempts = 0
+        converged = _converged(err, prev_err, frozen, config)
+        prev_err = err
+        if bool(converged.all()):
+            break
+        it += 1
+    return LMResult(solution=u, cost=cost, cost_init=cost_init, iterations=solves, converged=converged,
+                    damping=damping)
