@@ -1,0 +1,158 @@
+"""``diffplan demo``: the whole system on the embedded default, in one command (< 10 min here).
+
+1. generate SUMO traffic on shipped networks (or use ``--data``),
+2. build the feature cache with interaction-aware augmentation,
+3. train the tiny planner briefly,
+4. evaluate it closed loop (non-reactive and reactive) next to IDM and PDM-Closed on scenarios
+   cut from the validation recordings,
+5. print the score table and write ``report.md``, ``summary.json`` and a rollout GIF to ``-o``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+from diffplan.errors import DiffplanError
+from diffplan.evaluation.planners import PlannerSpec
+from diffplan.evaluation.report import SHORT, metric_means, score, wide_console
+from diffplan.evaluation.runner import ScenarioResult, evaluate, evaluate_scenario
+from diffplan.evaluation.scenarios import load_scenarios
+from diffplan.metrics import CLS_METRICS
+from diffplan.scenario.datatypes import Scenario
+from diffplan.sim.simulator import SimConfig
+
+#: the embedded default: two seeds of a real network with traffic lights and one synthetic junction;
+#: the dataset split (per source, by recording name) sends ingolstadt_s1 to validation
+DEFAULT_SUMO = (("cross", 0), ("ingolstadt", 0), ("ingolstadt", 1))
+
+
+def _stage(console: Console, text: str) -> float:
+    console.rule(f"[b]{text}")
+    return time.perf_counter()
+
+
+def _generate(out: Path, minutes: float, console: Console) -> list[Path]:
+    from diffplan.scenario import sumo_gen
+
+    paths = []
+    for network, seed in DEFAULT_SUMO:
+        target = out / f"{network}_s{seed}"
+        if (target / "sumo_log.npz").exists():
+            console.print(f"reusing {target}")
+        else:
+            sumo_gen.generate(network, out, minutes=minutes, seed=seed)
+            console.print(f"generated {target}")
+        paths.append(target)
+    return [out]
+
+
+def _val_scenarios(data: list[Path], dataset: Path, limit: int) -> list[Scenario]:
+    from diffplan.features.dataset import open_manifest
+
+    split = open_manifest(dataset, verify=False).split
+    val = {tuple(r.split(":", 1)) for r in split["recordings"].get("val", [])}
+    scenarios = [s for s in load_scenarios(data, progress=False) if (s.metadata.source, s.metadata.recording) in val]
+    if not scenarios:
+        raise DiffplanError("no closed-loop scenario in the validation recordings; give more or longer data")
+    # a spread over scenario types: round-robin over types in a fixed order
+    by_type: dict[str, list[Scenario]] = {}
+    for s in scenarios:
+        by_type.setdefault(s.metadata.scenario_type, []).append(s)
+    picked: list[Scenario] = []
+    while len(picked) < min(limit, len(scenarios)):
+        for t in sorted(by_type):
+            if by_type[t] and len(picked) < limit:
+                picked.append(by_type[t].pop(0))
+    return picked
+
+
+def _table_rows(results: dict[tuple[str, str], list[ScenarioResult]]) -> list[dict[str, Any]]:
+    rows = []
+    for (planner, mode), res in results.items():
+        means = metric_means(res)
+        rows.append({"planner": planner, "mode": mode, "score": score(res), "num_scenarios": len(res),
+                     **{m: 100 * means[m] for m in CLS_METRICS}})
+    return rows
+
+
+def _markdown(rows: list[dict[str, Any]], info: dict[str, Any]) -> str:
+    head = "| planner | mode | Score | " + " | ".join(SHORT[m] for m in CLS_METRICS) + " |"
+    sep = "|---|---|---:|" + "---:|" * len(CLS_METRICS)
+    lines = [f"| {r['planner']} | {r['mode']} | {r['score']:.2f} | " + " | ".join(f"{r[m]:.1f}" for m in CLS_METRICS)
+             + " |" for r in rows]
+    body = "\n".join([head, sep, *lines])
+    return (f"# diffplan demo\n\n{info['data_note']}\n\n"
+            f"- feature cache: {info['num_samples']} samples ({info['augment']} augmentation), "
+            f"train/val split by recording: {info['split']}\n"
+            f"- planner: tiny preset, {info['epochs']} epochs, run in `{info['run']}`\n"
+            f"- closed loop: {info['num_scenarios']} scenarios of the validation recordings, 15 s each, "
+            "nuPlan metrics (score = mean CLS x 100; metric columns are mean scores x 100)\n"
+            f"- wall time: {info['wall_s']:.0f} s\n\n{body}\n\n"
+            f"Rollout animation: `{info['animation']}`\n")
+
+
+def demo_cmd(args: argparse.Namespace) -> int:
+    console = wide_console()
+    out: Path = args.output
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    if args.data:
+        data = list(args.data)
+        data_note = "Data: " + ", ".join(str(p) for p in data)
+    else:
+        _stage(console, "1/5 generating SUMO traffic (the embedded default)")
+        data = _generate(out / "data", args.minutes, console)
+        data_note = ("Data: SUMO traffic generated on the networks " +
+                     ", ".join(f"{n} (seed {s})" for n, s in DEFAULT_SUMO) + f", {args.minutes:g} min each.")
+    _stage(console, "2/5 building the feature cache (interaction-aware augmentation)")
+    from diffplan.features.dataset import build_dataset
+
+    manifest = build_dataset(data, out / "dataset", augment="interaction", radius=50.0,
+                             log=lambda s: console.print(s))
+    console.print(f"{manifest.num_samples} samples; per split {manifest.per_split}")
+    _stage(console, "3/5 training the tiny planner")
+    from diffplan.training.train import train
+
+    run = out / "model"
+    train("tiny", out / "dataset", run, overrides={"epochs": args.epochs, "batch_size": 32,
+                                                    "warmup_epochs": min(1.0, float(args.epochs))},
+          progress=not args.no_progress)
+    _stage(console, "4/5 closed-loop evaluation: learned planner vs IDM vs PDM-Closed")
+    scenarios = _val_scenarios(data, out / "dataset", args.max_scenarios)
+    console.print(f"{len(scenarios)} scenarios: " + ", ".join(sorted({s.metadata.scenario_type for s in scenarios})))
+    specs = [PlannerSpec("learned", str(run)), PlannerSpec("idm"), PlannerSpec("pdm-closed")]
+    results: dict[tuple[str, str], list[ScenarioResult]] = {}
+    for mode in ("nonreactive", "reactive"):
+        for spec in specs:
+            results[(spec.name, mode)] = evaluate(scenarios, spec, SimConfig(mode=mode), workers=args.workers)
+    _stage(console, "5/5 report")
+    rows = _table_rows(results)
+    from rich.table import Table
+
+    table = Table(title="diffplan demo: closed-loop scores (nuPlan metrics)")
+    for col in ("planner", "mode", "Score", *(SHORT[m] for m in CLS_METRICS)):
+        table.add_column(col, justify="left" if col in ("planner", "mode") else "right")
+    for r in rows:
+        table.add_row(r["planner"], r["mode"], f"{r['score']:.2f}", *(f"{r[m]:.1f}" for m in CLS_METRICS))
+    console.print(table)
+    from diffplan.viz.animate import animate_log
+
+    learned = results[("learned", "reactive")]
+    shown = max(learned, key=lambda r: (r.score, r.scenario_id))
+    scn = next(s for s in scenarios if s.id == shown.scenario_id)
+    _, run_result = evaluate_scenario(scn, specs[0], SimConfig(mode="reactive"))
+    gif = animate_log(run_result.log, out / "rollout.gif", title=f"learned planner, {scn.id}")
+    info = {"data_note": data_note, "num_samples": manifest.num_samples, "augment": "interaction",
+            "split": manifest.split, "epochs": args.epochs, "run": str(run), "num_scenarios": len(scenarios),
+            "wall_s": time.perf_counter() - t_start, "animation": str(gif)}
+    (out / "report.md").write_text(_markdown(rows, info))
+    (out / "summary.json").write_text(json.dumps({"rows": rows, **{k: v for k, v in info.items()
+                                                                   if k != "data_note"}}, indent=2, default=str))
+    console.print(f"report: {out / 'report.md'}  animation: {gif}  ({info['wall_s']:.0f} s)")
+    return 0
