@@ -2,17 +2,28 @@
 
 ``tiny`` trains on two CPU cores in minutes; ``paper`` has PLUTO's sizes (SPEC §6). The config
 round-trips through JSON (it is stored next to every checkpoint) and nests the ``FeatureConfig``
-the model was trained with, so a planner rebuilds exactly the features its weights expect.
+the model was trained with, so a planner rebuilds exactly the features its weights expect, and
+the ``LMConfig`` of the differentiable refinement (M2, SPEC §7; ``refine_lm.<name>`` overrides).
 """
 
 from __future__ import annotations
 
 import json
+import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 from diffplan.errors import DataError
 from diffplan.features.batch import FeatureConfig
+from diffplan.model.optimizer.solver import LMConfig
+
+#: refine_categories: R0 all residual categories, R1 without efficiency, R2 without comfort,
+#: R3 without safety (kinematics always stays; SPEC §10 residual ablations)
+REFINE_ABLATIONS = ("R0", "R1", "R2", "R3")
+#: refine_weight_context, the cost-weight network's input: "constant" = DIPP's constant 1 (learnt,
+#: scene-independent weights), "ego" = the encoder's ego token (scene-dependent weights)
+REFINE_CONTEXTS = ("constant", "ego")
+_NESTED = ("features", "refine_lm")
 
 
 @dataclass(frozen=True)
@@ -35,7 +46,11 @@ class PlannerModelConfig:
     semantic_dim: int = 0  # D_sem of the LLM feature F_sem; 0 = no semantic branch (its modules are absent)
     semantic_gate: bool = True  # Eq. 10 gate g^l (False = M3*: plain addition)
     semantic_gate_per_head: bool = False  # one gate per head instead of one per layer
+    refine: bool = False  # M2: refine the selected trajectory by the differentiable LM optimizer (SPEC §7)
+    refine_categories: str = "R0"  # REFINE_ABLATIONS
+    refine_weight_context: str = "constant"  # REFINE_CONTEXTS
     features: FeatureConfig = field(default_factory=FeatureConfig)
+    refine_lm: LMConfig = field(default_factory=LMConfig)
 
     def __post_init__(self) -> None:
         checks = {
@@ -57,6 +72,20 @@ class PlannerModelConfig:
             if not ok:
                 raise DataError("PlannerModelConfig", name, getattr(self, name), "out of range "
                                 "(dim must be a positive multiple of heads, rates in [0, 1))")
+        choices = {"refine_categories": REFINE_ABLATIONS, "refine_weight_context": REFINE_CONTEXTS}
+        for name, known in choices.items():
+            if getattr(self, name) not in known:
+                raise DataError("PlannerModelConfig", name, getattr(self, name), f"must be one of {', '.join(known)}")
+        lm = self.refine_lm
+        lm_checks = {"max_iterations": lm.max_iterations >= 1, "step_size": lm.step_size > 0,
+                     "damping": lm.damping > 0, "abs_err_tolerance": lm.abs_err_tolerance >= 0,
+                     "rel_err_tolerance": lm.rel_err_tolerance >= 0, "damping_eps": lm.damping_eps >= 0,
+                     "up_damping_ratio": lm.up_damping_ratio > 1, "down_damping_ratio": lm.down_damping_ratio > 1,
+                     "max_all_reject_attempts": lm.max_all_reject_attempts >= 1,
+                     "dense_max_batch": lm.dense_max_batch >= 0, "steps_per_block": lm.steps_per_block >= 2}
+        for name, ok in lm_checks.items():
+            if not ok:
+                raise DataError("PlannerModelConfig", f"refine_lm.{name}", getattr(lm, name), "out of range")
 
     @property
     def ref_length(self) -> float:
@@ -73,11 +102,13 @@ class PlannerModelConfig:
         return self.dim // self.heads
 
     def with_overrides(self, overrides: dict[str, Any], source: str = "overrides") -> PlannerModelConfig:
-        """A copy with some fields replaced (``features.<name>`` reaches the nested config)."""
+        """A copy with some fields replaced (``features.<name>`` and ``refine_lm.<name>`` reach the
+        nested configs)."""
         merged = self.to_dict()
         for key, value in overrides.items():
-            if key.startswith("features."):
-                merged["features"][key.split(".", 1)[1]] = value
+            scope, _, name = key.partition(".")
+            if name and scope in _NESTED:
+                merged[scope][name] = value
             else:
                 merged[key] = value
         return PlannerModelConfig.from_dict(merged, source)
@@ -93,11 +124,12 @@ class PlannerModelConfig:
         """Strict: unknown keys and wrongly typed values raise ``DataError`` naming ``source``."""
         if not isinstance(data, dict):
             raise DataError(source, "<root>", type(data).__name__, "a model config must be a JSON object")
-        kwargs = _typed_fields(PlannerModelConfig, {k: v for k, v in data.items() if k != "features"}, source)
-        feat = data.get("features", {})
-        if not isinstance(feat, dict):
-            raise DataError(source, "features", feat, "must be a JSON object")
-        kwargs["features"] = FeatureConfig(**_typed_fields(FeatureConfig, feat, source, prefix="features."))
+        kwargs = _typed_fields(PlannerModelConfig, {k: v for k, v in data.items() if k not in _NESTED}, source)
+        for name, cls in (("features", FeatureConfig), ("refine_lm", LMConfig)):
+            nested = data.get(name, {})
+            if not isinstance(nested, dict):
+                raise DataError(source, name, nested, "must be a JSON object")
+            kwargs[name] = cls(**_typed_fields(cls, nested, source, prefix=f"{name}."))
         return PlannerModelConfig(**kwargs)
 
     @staticmethod
@@ -110,13 +142,24 @@ class PlannerModelConfig:
 
 
 def _typed_fields(cls: type, data: dict[str, Any], source: str, prefix: str = "") -> dict[str, Any]:
-    """Check keys against the dataclass fields and coerce ints/floats/bools to their declared type."""
-    declared = {f.name: f for f in fields(cls) if f.name != "features"}
+    """Check keys against the dataclass fields and coerce ints/floats/bools to their declared type
+    (strings and ``Literal`` choices are checked, not coerced)."""
+    hints = typing.get_type_hints(cls)
+    declared = {f.name: f for f in fields(cls) if f.name not in _NESTED}
     out: dict[str, Any] = {}
     for key, value in data.items():
         if key not in declared:
             raise DataError(source, prefix + key, value, f"unknown field; known: {', '.join(sorted(declared))}")
-        kind = {"int": int, "float": float, "bool": bool}[str(declared[key].type)]
+        hint = hints[key]
+        if hint is str or typing.get_origin(hint) is typing.Literal:
+            if not isinstance(value, str):
+                raise DataError(source, prefix + key, value, "must be a string")
+            choices = typing.get_args(hint)
+            if choices and value not in choices:
+                raise DataError(source, prefix + key, value, f"must be one of {', '.join(choices)}")
+            out[key] = value
+            continue
+        kind = {int: int, float: float, bool: bool}[hint]
         if kind is bool and not isinstance(value, bool):
             raise DataError(source, prefix + key, value, "must be true or false")
         if kind is int and (isinstance(value, bool) or not isinstance(value, int)):

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
@@ -30,6 +31,9 @@ from torch import Tensor, nn
 from diffplan.errors import DataError
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.config import PlannerModelConfig
+
+if TYPE_CHECKING:
+    from diffplan.model.optimizer.from_batch import BatchRefiner
 
 INVALID_SCORE = -1e6  #: score of a query on a padded reference line (finite, so softmax/CE stay finite)
 TOKEN_TYPES = 4  # ego, agent, lane, crosswalk
@@ -464,6 +468,13 @@ class PlannerModel(nn.Module):
         self.ref_free_head = TrajectoryHead(cfg)
         self.decoder = PlanningDecoder(cfg)
         self.apply(_init_weights)
+        # M2: the cost-weight network + LM refinement (SPEC §7), after the init above, which would
+        # overwrite the weight network's start at relative weights 1; absent without ``refine``
+        self.refinement: BatchRefiner | None = None
+        if cfg.refine:
+            from diffplan.model.optimizer.from_batch import BatchRefiner
+
+            self.refinement = BatchRefiner(cfg)
 
     def encode(self, batch: PlanningBatch) -> SceneEncoding:
         """Scene tokens (B, N, D) and their mask; ``batch`` must be sanitised."""

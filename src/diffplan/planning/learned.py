@@ -5,6 +5,11 @@ inference mode) -> the highest-score candidate (the reference-free trajectory wh
 reference line) -> from the subject frame (box centre at now) to the world -> rear-axle poses
 (80, 3) and speeds. Weights come from safetensors and the config from JSON; nothing is unpickled.
 
+With the model config's ``refine`` on (M2), or the option ``refine=true``, the best candidate is
+refined by the differentiable LM optimizer against the predicted agents (SPEC §7); the step keeps
+the unrefined candidate when the solve is not finite or raises the cost, and ``refine_stats``
+counts calls and such fallbacks (``refine=false`` plans without the refinement).
+
 With a semantic source (M3 / M3*: options ``llm=LLM_RUN`` and ``schedule=NAME``) the model also
 gets F_sem from the frozen LLM behind the complexity-aware scheduler: the LLM runs inside the step
 only when the schedule calls it, otherwise the last (possibly stale) feature is reused, exactly as
@@ -22,10 +27,11 @@ import torch
 from numpy.typing import NDArray
 
 from diffplan.errors import CheckpointError, DiffplanError
-from diffplan.features.batch import collate
+from diffplan.features.batch import PlanningBatch, collate
 from diffplan.geometry import wrap_angle
 from diffplan.model.config import PlannerModelConfig
-from diffplan.model.planner_model import PlannerModel, PlannerOutput
+from diffplan.model.optimizer.from_batch import BatchRefiner, RefineStats
+from diffplan.model.planner_model import PlannerModel, PlannerOutput, sanitize_batch
 from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
 from diffplan.sim.datatypes import VehicleParameters
 
@@ -62,8 +68,14 @@ class LearnedPlanner(Planner):
     name = "learned"
 
     def __init__(self, model: PlannerModel, device: str = "cpu", threads: int = 1,
-                 semantic: ScheduledSemantics | None = None) -> None:
+                 semantic: ScheduledSemantics | None = None, refine: bool | None = None) -> None:
+        """``refine``: None follows the model config, True forces the refinement (with the model's
+        weight network, or an untrained one if the model has none), False turns it off."""
         self.model = model.to(device).eval()
+        self.refinement = _refinement(model, refine)
+        if self.refinement is not None:
+            self.refinement.to(device).eval()
+        self.refine_ms: list[float] = []  # the refinement's time per step (empty without it)
         self.semantic = semantic
         self.semantic_ms: list[float] = []  # F_sem per step: the LLM's time when it is called, else ~0
         self.cfg: PlannerModelConfig = model.cfg
@@ -91,9 +103,10 @@ class LearnedPlanner(Planner):
         threads = _option(opts, "threads", int, 1)
         llm = _option(opts, "llm", str, None)
         schedule = _option(opts, "schedule", str, None)
+        refine = _switch(_option(opts, "refine", str, "auto"))
         if opts:
             raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
-                                "(known: device, threads, llm, schedule)")
+                                "(known: device, threads, llm, schedule, refine)")
         weights, cfg = load_weights(Path(path))
         model = PlannerModel(cfg)
         try:
@@ -111,7 +124,7 @@ class LearnedPlanner(Planner):
             from diffplan.model.semantics.run import scheduled_source
 
             semantic = scheduled_source(llm, schedule or "adaptive", cfg, device)
-        return LearnedPlanner(model, device=device, threads=threads, semantic=semantic)
+        return LearnedPlanner(model, device=device, threads=threads, semantic=semantic, refine=refine)
 
     def initialize(self, init: PlannerInitialization) -> None:
         self._init = init
@@ -139,8 +152,44 @@ class LearnedPlanner(Planner):
         t2 = time.perf_counter()
         with torch.inference_mode():
             out = self.model(batch, semantic)
-        self.timings.append(((t1 - t0) * 1e3, (time.perf_counter() - t2) * 1e3))
+        t3 = time.perf_counter()
+        self.timings.append(((t1 - t0) * 1e3, (t3 - t2) * 1e3))
         self.semantic_ms.append((t2 - t1) * 1e3)
         self.last_output = out
-        poses, speeds = subject_to_world(out.best[0].cpu().numpy(), origin, self._init.vehicle)
+        plan = out.best
+        if self.refinement is not None:
+            plan = self._refine(batch, out)
+            self.refine_ms.append((time.perf_counter() - t3) * 1e3)
+        poses, speeds = subject_to_world(plan[0].cpu().numpy(), origin, self._init.vehicle)
         return Trajectory(poses=poses, speeds=speeds)
+
+    def _refine(self, batch: PlanningBatch, out: PlannerOutput) -> torch.Tensor:
+        """The best candidate refined on the reference line it was decoded from (B, T, 4)."""
+        assert self.refinement is not None
+        line = torch.where(out.best_index >= 0, out.best_index // self.cfg.num_modes, -1)
+        with torch.inference_mode():
+            result = self.refinement(sanitize_batch(batch), out, out.best, line)
+        return result.trajectory
+
+    @property
+    def refine_stats(self) -> RefineStats | None:
+        """Refinement calls and fallbacks to the unrefined candidate so far (None without refinement)."""
+        return self.refinement.stats if self.refinement is not None else None
+
+
+def _switch(text: str) -> bool | None:
+    """The ``refine`` option: auto (the model config's setting), true or false."""
+    value = text.strip().lower()
+    if value == "auto":
+        return None
+    if value in ("true", "on", "1", "yes"):
+        return True
+    if value in ("false", "off", "0", "no"):
+        return False
+    raise DiffplanError(f"learned planner option refine={text!r} must be auto, true or false")
+
+
+def _refinement(model: PlannerModel, refine: bool | None) -> BatchRefiner | None:
+    if refine is False or (refine is None and model.refinement is None):
+        return None
+    return model.refinement if model.refinement is not None else BatchRefiner.for_config(model.cfg)

@@ -1,7 +1,9 @@
 """The Lightning module: planner + losses + AdamW with linear warm-up and cosine decay (SPEC §8).
 
-Two plug points for later stages, both ``None`` here:
+Two plug points for later stages:
 - ``refine``: τ* = refine(target-query trajectory) before L_plan (the differentiable optimizer);
+  set from the model's own ``BatchRefiner`` when the model config has ``refine`` on (M2), which
+  also logs ``<split>/refine_fallbacks``, the share of samples that kept their unrefined trajectory;
 - ``semantic``: (batch, scene encoding) -> (F_sem, mask) for the gated semantic branch (the LLM).
 """
 
@@ -122,6 +124,8 @@ class PlannerModule(L.LightningModule):
         self.train_cfg = TrainConfig.from_dict(train, "hyper_parameters.train")
         self.model = PlannerModel(self.model_cfg)
         self.refine: RefineHook | None = None
+        if self.model.refinement is not None:  # M2: train through the optimizer
+            self.refine = self.model.refinement.loss_hook(self.model_cfg.num_modes, self.model_cfg.ref_length)
         self.semantic: SemanticHook | None = None
 
     def forward(self, batch: PlanningBatch, semantic: Tensor | None = None) -> PlannerOutput:
@@ -146,6 +150,10 @@ class PlannerModule(L.LightningModule):
         for name, value in loss.scalars().items():
             self.log(f"{prefix}/{name}", value, batch_size=batch_size, on_step=on_step, on_epoch=True,
                      prog_bar=name == "total", sync_dist=True)
+        refined = self.model.refinement.last if self.model.refinement is not None else None
+        if self.refine is not None and refined is not None:
+            self.log(f"{prefix}/refine_fallbacks", float(refined.fell_back.float().mean()), batch_size=batch_size,
+                     on_step=on_step, on_epoch=True, sync_dist=True)
 
     def training_step(self, batch: PlanningBatch | SemanticBatch, batch_idx: int) -> Tensor:
         _, loss = self.losses(batch)
@@ -194,7 +202,7 @@ def apply_overrides(model_cfg: PlannerModelConfig, train_cfg: TrainConfig,
                 raise DataError("--set", key, value,
                                 f"unknown training setting; known: {', '.join(sorted(train_keys))}")
             t[name] = value
-        elif scope == "model" or name in model_keys or name.startswith("features."):
+        elif scope == "model" or name in model_keys or name.startswith(("features.", "refine_lm.")):
             m[name] = value
         else:
             raise DataError("--set", key, value, "unknown setting; use a field of PlannerModelConfig or TrainConfig")

@@ -12,7 +12,14 @@ from diffplan.model.optimizer.residuals import (
     Scene,
     TrajectoryContext,
 )
-from diffplan.model.optimizer.solver import LMConfig, LMResult, levenberg_marquardt, solve_banded, solve_dense
+from diffplan.model.optimizer.solver import (
+    LMConfig,
+    LMResult,
+    levenberg_marquardt,
+    solve_banded,
+    solve_dense,
+    solve_lapack,
+)
 from diffplan.model.optimizer.weights import (
     CATEGORIES,
     CategoryFactors,
@@ -48,4 +55,5 @@ __all__ = [
     "optimizer_cost",
     "solve_banded",
     "solve_dense",
+    "solve_lapack",
 ]

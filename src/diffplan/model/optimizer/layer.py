@@ -7,9 +7,10 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from diffplan.model.optimizer import fast
 from diffplan.model.optimizer.objective import Objective
 from diffplan.model.optimizer.problem import RefinementProblem
-from diffplan.model.optimizer.residuals import RESIDUAL_GROUPS, ResidualConfig, Scene
+from diffplan.model.optimizer.residuals import GROUP_NAMES, RESIDUAL_GROUPS, ResidualConfig, Scene
 from diffplan.model.optimizer.solver import LMConfig, levenberg_marquardt
 from diffplan.model.optimizer.weights import CostWeights
 
@@ -43,14 +44,18 @@ class TrajectoryRefiner(nn.Module):
     cost exceeds the initial one. Scenes with non-finite inputs are not optimised at all (they
     are replaced by zeros inside the solve) so they cannot poison the rest of the batch.
     ``num_calls``, ``num_scenes`` and ``num_fallbacks`` count forward calls, scenes and fallbacks.
+
+    With ``fast_path`` (default) a single CPU scene refined without autograd (inference) is
+    solved by :mod:`fast` in numpy float64: the same numbers, about ten times sooner.
     """
 
     def __init__(self, residual_config: ResidualConfig | None = None, lm_config: LMConfig | None = None,
-                 validate_inputs: bool = True) -> None:
+                 validate_inputs: bool = True, fast_path: bool = True) -> None:
         super().__init__()
         self.residual_config = residual_config or ResidualConfig()
         self.lm_config = lm_config or LMConfig()
         self.validate_inputs = validate_inputs
+        self.fast_path = fast_path
         self.num_calls = 0
         self.num_scenes = 0
         self.num_fallbacks = 0
@@ -62,9 +67,15 @@ class TrajectoryRefiner(nn.Module):
         groups = [cls() for cls, on in zip(RESIDUAL_GROUPS, weights.enabled) if on]
         return Objective(scene, groups, weights.active(problem.batch_size).to(problem.init.dtype))
 
+    def uses_fast_path(self, problem: RefinementProblem) -> bool:
+        return (self.fast_path and problem.batch_size == 1 and not torch.is_grad_enabled()
+                and problem.init.device.type == "cpu")
+
     def forward(self, problem: RefinementProblem, weights: CostWeights) -> RefinementResult:
         if self.validate_inputs:
             problem.validate()
+        if self.uses_fast_path(problem):
+            return self._count(self._forward_fast(problem, weights))
         init = problem.init
         bad_input = ~(
             torch.isfinite(init).all(dim=(1, 2))
@@ -86,11 +97,36 @@ class TrajectoryRefiner(nn.Module):
         trajectory = torch.where(fell_back[:, None, None], init, lm.solution)
         cost_init = torch.where(bad_input, torch.nan, lm.cost_init)
         cost_final = torch.where(fell_back, cost_init, cost_solution)
+        return self._count(RefinementResult(trajectory=trajectory, cost_init=cost_init, cost_final=cost_final,
+                                            iterations=lm.iterations, fell_back=fell_back,
+                                            residual_dim=objective.dim))
+
+    def _forward_fast(self, problem: RefinementProblem, weights: CostWeights) -> RefinementResult:
+        init = problem.init
+        names = tuple(name for name, on in zip(GROUP_NAMES, weights.enabled) if on)
+        dim = fast.residual_dim(names, self.residual_config, problem.horizon)
+        active = weights.active(1)
+        finite = bool(torch.isfinite(init).all() & torch.isfinite(problem.current).all()
+                      & torch.isfinite(weights.values).all())
+        if not finite:
+            nan = init.new_full((1,), torch.nan)
+            return RefinementResult(trajectory=init, cost_init=nan, cost_final=nan, iterations=0,
+                                    fell_back=torch.ones(1, dtype=torch.bool, device=init.device), residual_dim=dim)
+        out = fast.refine_one(problem, names, active[0].detach().cpu().numpy(), self.residual_config,
+                              self.lm_config)
+        solution = torch.from_numpy(out.solution).to(dtype=init.dtype)[None]
+        cost_init = init.new_full((1,), out.cost_init)
+        cost = init.new_full((1,), out.cost)
+        fell_back = ~(torch.isfinite(solution).all() & torch.isfinite(cost).all()) | (cost > cost_init)
+        return RefinementResult(trajectory=torch.where(fell_back, init, solution), cost_init=cost_init,
+                                cost_final=torch.where(fell_back, cost_init, cost), iterations=out.iterations,
+                                fell_back=fell_back.reshape(1), residual_dim=dim)
+
+    def _count(self, result: RefinementResult) -> RefinementResult:
         self.num_calls += 1
-        self.num_scenes += problem.batch_size
-        self.num_fallbacks += int(fell_back.sum())
-        return RefinementResult(trajectory=trajectory, cost_init=cost_init, cost_final=cost_final,
-                                iterations=lm.iterations, fell_back=fell_back, residual_dim=objective.dim)
+        self.num_scenes += int(result.fell_back.shape[0])
+        self.num_fallbacks += int(result.fell_back.sum())
+        return result
 
 
 def optimizer_cost(result: RefinementResult) -> Tensor:

@@ -38,7 +38,9 @@ class RefinementProblem:
         agent_xyh: (B, N, T, 3) predicted agent poses for t = 1..T (N may be 0).
         agent_size: (B, N, 2) agent (length, width).
         agent_mask: (B, N, T) bool, valid predicted poses.
-        ego_length, ego_width, wheelbase: the planning subject's box and wheelbase (m).
+        ego_length, ego_width: the planning subject's box (m), one value for the batch or a
+            (B,) tensor per scene (augmented samples re-centre on subjects of other sizes).
+        wheelbase: the subject's wheelbase (m).
     """
 
     init: Tensor
@@ -50,8 +52,8 @@ class RefinementProblem:
     agent_xyh: Tensor
     agent_size: Tensor
     agent_mask: Tensor
-    ego_length: float = EGO_LENGTH
-    ego_width: float = EGO_WIDTH
+    ego_length: float | Tensor = EGO_LENGTH
+    ego_width: float | Tensor = EGO_WIDTH
     wheelbase: float = EGO_WHEELBASE
 
     @property
@@ -122,7 +124,14 @@ class RefinementProblem:
             raise DataError(_WHERE, "agent_size", float(sizes.min()), "agent length and width must be positive")
         for name in ("ego_length", "ego_width", "wheelbase"):
             value = getattr(self, name)
-            if not value > 0:
+            if isinstance(value, Tensor):
+                _check_shape(name, value, (self.batch_size,))
+                if not value.is_floating_point():
+                    raise DataError(_WHERE, name, value.dtype, "must be a floating tensor")
+                bad = ~(torch.isfinite(value) & (value > 0))
+                if bool(bad.any()):
+                    raise DataError(_WHERE, name, float(value[bad][0]), "must be finite and positive")
+            elif not value > 0:
                 raise DataError(_WHERE, name, value, "must be positive")
 
 

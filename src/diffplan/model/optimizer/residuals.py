@@ -245,8 +245,8 @@ class Scene:
     heading_slots: Tensor  # (T,) bool, slots t with t + 1 a heading step
     safety_slots: Tensor  # (T,) bool
     safety_index: Tensor  # (K,) long, the safety slots
-    ego_length: float
-    ego_width: float
+    ego_length: float | Tensor  # a (B, 1, 1) tensor when the sizes differ per scene
+    ego_width: float | Tensor
     wheelbase: float
     config: ResidualConfig
 
@@ -276,8 +276,14 @@ class Scene:
         return Scene(
             current=problem.current if current is None else current, horizon=horizon, reference=reference,
             agents=agents, heading_slots=heading_slots, safety_slots=safety_slots, safety_index=idx,
-            ego_length=problem.ego_length, ego_width=problem.ego_width, wheelbase=problem.wheelbase, config=config,
+            ego_length=_per_scene(problem.ego_length), ego_width=_per_scene(problem.ego_width),
+            wheelbase=problem.wheelbase, config=config,
         )
+
+
+def _per_scene(size: float | Tensor) -> float | Tensor:
+    """A (B,) size -> (B, 1, 1), to broadcast against (B, N, K) agent terms."""
+    return size[:, None, None] if isinstance(size, Tensor) else size
 
 
 def _step_index(steps: tuple[int, ...], device: torch.device) -> Tensor:

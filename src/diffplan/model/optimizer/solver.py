@@ -28,7 +28,10 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Literal
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
+from scipy.linalg.lapack import dpbtrf, dpbtrs
 from torch import Tensor
 from torch.autograd.function import once_differentiable
 
@@ -43,9 +46,12 @@ class LMConfig:
     """Solver options; the paper's values (SPEC §7) mapped onto Theseus's option names.
 
     ``damping_eps`` is the paper's "stability constant" 1e-6: Theseus's ``damping_eps`` added to
-    the ellipsoidal damping diagonal. ``linear_solver`` picks the banded block-Cholesky solve
-    or a dense Cholesky; ``"auto"`` uses the dense one for batches up to ``dense_max_batch``,
-    where it measured faster (benchmarks/trajopt.py). Both give the same answer.
+    the ellipsoidal damping diagonal. ``linear_solver`` picks the solve of the damped system:
+    ``"lapack"``, LAPACK's banded Cholesky (``dpbtrf``/``dpbtrs``, CPU only) on all scenes at
+    once; ``"banded"``, a block-tridiagonal Cholesky in torch ops (any device); ``"dense"``, a
+    dense Cholesky of the assembled matrix. ``"auto"`` takes LAPACK on the CPU and elsewhere the
+    dense solve for batches up to ``dense_max_batch``, the torch banded one above
+    (benchmarks/trajopt.py). All give the same answer up to rounding.
     """
 
     max_iterations: int = 5
@@ -60,7 +66,7 @@ class LMConfig:
     up_damping_ratio: float = 11.0
     down_damping_ratio: float = 9.0
     max_all_reject_attempts: int = 3
-    linear_solver: Literal["auto", "banded", "dense"] = "auto"
+    linear_solver: Literal["auto", "lapack", "banded", "dense"] = "auto"
     dense_max_batch: int = 4
     steps_per_block: int = 2
 
@@ -214,6 +220,75 @@ class _Factor:
         return torch.cat(xs, dim=1).reshape(b, -1, 4)[:, : self.horizon]
 
 
+# LAPACK's lower band storage of one scene: ab[k, c] = H[c + k, c] for k = 0..BAND_ROWS - 1
+BAND_ROWS = 12
+
+
+def band_to_lapack(band: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Bands (B, T, 3, 4, 4) -> (B, 4T, 12): row c of scene b holds H_b[c + k, c] at column k.
+
+    Band block (i, d) entry (r, c) is H[4 (i + d) + c, 4 i + r] (lower triangle): column
+    4 i + r, offset k = 4 d + c - r; one slice per (d, r). Blocks past the horizon are left
+    out, so that scenes stacked one after the other stay uncoupled: they form one banded
+    matrix of bandwidth 11 whose Fortran band storage (12, 4TB) is the transpose of this
+    array's (4TB, 12) view, so LAPACK gets it without a copy.
+    """
+    b, horizon = band.shape[:2]
+    out = np.zeros((b, horizon, 4, BAND_ROWS))
+    for d in range(3):
+        if horizon <= d:
+            break
+        for r in range(4):
+            first = r if d == 0 else 0  # the diagonal block's lower triangle only
+            out[:, : horizon - d, r, 4 * d + first - r : 4 * d + 4 - r] = band[:, : horizon - d, d, r, first:]
+    return out.reshape(b, 4 * horizon, BAND_ROWS)
+
+
+class LapackFactor:
+    """Banded Cholesky of a batch of SPD band matrices by one LAPACK ``dpbtrf`` on all scenes.
+
+    Scenes are stacked into one banded matrix (they are uncoupled, so its factor is the
+    per-scene factors side by side): one library call instead of a Python loop over time or
+    scenes. A scene that is not positive definite (only possible with non-finite or
+    indefinite input) is replaced by the identity and solves to zero: no step.
+    """
+
+    def __init__(self, lapack_band: NDArray[np.float64]) -> None:
+        b, n, _ = lapack_band.shape
+        ab = np.array(lapack_band, dtype=np.float64, order="C")  # owned: a failed scene is edited in place
+        self.failed: list[int] = []
+        while True:
+            factor, info = dpbtrf(ab.reshape(b * n, BAND_ROWS).T, lower=1)
+            if info <= 0:
+                break
+            scene = (info - 1) // n
+            self.failed.append(scene)
+            ab[scene] = 0.0
+            ab[scene, :, 0] = 1.0
+        self.factor = factor
+        self.shape = (b, n)
+
+    def solve_numpy(self, rhs: NDArray[np.float64]) -> NDArray[np.float64]:
+        """x (B, 4T) with H x = rhs (B, 4T)."""
+        b, n = self.shape
+        x, _ = dpbtrs(self.factor, np.ascontiguousarray(rhs, dtype=np.float64).reshape(b * n, 1), lower=1)
+        x = x.reshape(b, n)
+        if self.failed:
+            x[self.failed] = 0.0
+        return x
+
+    def solve(self, rhs: Tensor) -> Tensor:
+        """x (B, T, 4) with H x = rhs (B, T, 4), in the dtype of ``rhs``."""
+        x = self.solve_numpy(rhs.detach().cpu().numpy().reshape(self.shape))
+        return torch.from_numpy(x).to(dtype=rhs.dtype, device=rhs.device).view(rhs.shape)
+
+    @staticmethod
+    def of(band: Tensor, steps: int = 0) -> LapackFactor:
+        if band.device.type != "cpu":
+            raise ValueError("the LAPACK solve runs on CPU tensors only")
+        return LapackFactor(band_to_lapack(band.detach().numpy().astype(np.float64, copy=False)))
+
+
 class _SPDBandSolve(torch.autograd.Function):
     """x = H^-1 rhs for the symmetric band H; the backward reuses the factor.
 
@@ -225,7 +300,8 @@ class _SPDBandSolve(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, band: Tensor, rhs: Tensor, steps: int) -> Tensor:
-        factor = _Factor.of(band.detach(), steps)
+        # steps = 0: LAPACK's banded Cholesky; otherwise the torch block Cholesky
+        factor = LapackFactor.of(band.detach()) if steps == 0 else _Factor.of(band.detach(), steps)
         x = factor.solve(rhs.detach())
         ctx.factor = factor
         ctx.save_for_backward(x)
@@ -269,11 +345,25 @@ def solve_dense(band: Tensor, rhs: Tensor) -> Tensor:
     return out
 
 
+def solve_lapack(band: Tensor, rhs: Tensor) -> Tensor:
+    """The same system by LAPACK's banded Cholesky on all scenes at once (CPU, differentiable).
+
+    Computed in float64 whatever the input dtype; the result has the dtype of ``rhs``.
+    """
+    out: Tensor = _SPDBandSolve.apply(band, rhs, 0)
+    return out
+
+
 def _solve(band: Tensor, rhs: Tensor, config: LMConfig) -> Tensor:
-    dense = config.linear_solver == "dense" or (
-        config.linear_solver == "auto" and band.shape[0] <= config.dense_max_batch
-    )
-    return solve_dense(band, rhs) if dense else solve_banded(band, rhs, config.steps_per_block)
+    method = config.linear_solver
+    if method == "auto":
+        if band.device.type == "cpu":
+            method = "lapack"
+        else:
+            method = "dense" if band.shape[0] <= config.dense_max_batch else "banded"
+    if method == "lapack":
+        return solve_lapack(band, rhs)
+    return solve_dense(band, rhs) if method == "dense" else solve_banded(band, rhs, config.steps_per_block)
 
 
 @torch.no_grad()

@@ -6,6 +6,11 @@ layer starts at zero weight and a bias of log(e - 1), so every relative weight s
 Without a context the network gets a constant input of 1 (DIPP's cost MLP), i.e. the weights
 are learnt but not scene-dependent. Category switches turn efficiency, comfort or safety off
 (the R1/R2/R3 ablations); kinematics is always on.
+
+``normalize`` divides the relative weights by their mean over the enabled groups (DIPP's softmax
+plays this role). Training with L_cost needs it: LM's step is invariant to a common scale of all
+weights (up to the tiny damping epsilon), so L_plan gives that scale no gradient while L_cost,
+the weighted cost itself, would shrink it towards zero and with it the refinement.
 """
 
 from __future__ import annotations
@@ -90,9 +95,10 @@ class CostWeightNet(nn.Module):
     """MLP(context) -> softplus relative weights x fixed category factors x switches."""
 
     def __init__(self, context_dim: int = 0, hidden: int = 64, switches: CategorySwitches | None = None,
-                 factors: CategoryFactors | None = None) -> None:
+                 factors: CategoryFactors | None = None, normalize: bool = False) -> None:
         super().__init__()
         self.context_dim = context_dim
+        self.normalize = normalize
         self.switches = switches or CategorySwitches()
         self.factors = factors or CategoryFactors()
         groups = len(GROUP_NAMES)
@@ -101,8 +107,9 @@ class CostWeightNet(nn.Module):
         assert isinstance(out, nn.Linear)
         nn.init.zeros_(out.weight)
         nn.init.constant_(out.bias, math.log(math.e - 1.0))
-        scale = torch.tensor(self.factors.per_group()) * torch.tensor(self.switches.group_mask(), dtype=torch.float32)
-        self.register_buffer("scale", scale, persistent=False)
+        enabled = torch.tensor(self.switches.group_mask(), dtype=torch.float32)
+        self.register_buffer("scale", torch.tensor(self.factors.per_group()) * enabled, persistent=False)
+        self.register_buffer("enabled", enabled, persistent=False)
 
     def forward(self, context: Tensor | None = None) -> CostWeights:
         """``context`` (B, context_dim), or None for the constant input -> weights (B or 1, G)."""
@@ -115,5 +122,8 @@ class CostWeightNet(nn.Module):
         elif context.ndim != 2 or context.shape[1] != self.context_dim:
             raise ValueError(f"context must be (B, {self.context_dim}), got {tuple(context.shape)}")
         relative = nn.functional.softplus(self.mlp(context))
+        if self.normalize:
+            enabled = self.get_buffer("enabled").to(relative.dtype)
+            relative = relative * (enabled.sum() / (relative * enabled).sum(-1, keepdim=True))
         scale = self.get_buffer("scale").to(relative.dtype)
         return CostWeights(values=relative * scale, enabled=self.switches.group_mask())
