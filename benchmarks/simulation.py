@@ -93,7 +93,8 @@ def main() -> None:
         for w, s in walls.items():
             scale.add_row(str(w), f"{s:.1f}", f"{walls[1] / s:.2f}")
         result["workers2_speedup"] = round(walls[1] / walls[2], 3)
-        result["workers_identical_results"] = result["pdm_closed_workers1_scores"] == result["pdm_closed_workers2_scores"]
+        same = result["pdm_closed_workers1_scores"] == result["pdm_closed_workers2_scores"]
+        result["workers_identical_results"] = same
         console.print(scale)
     print("RESULT " + json.dumps(result))
 

@@ -142,6 +142,35 @@ def _llm_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func="diffplan.commands.llm:cache_cmd")
 
 
+def _demo_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="the whole system on the embedded SUMO default (the README's main job)")
+    p.add_argument("--data", type=Path, nargs="+", help="real logs instead of generated SUMO traffic")
+    p.add_argument("-o", "--output", type=Path, default=Path("runs/demo"))
+    p.add_argument("--minutes", type=float, default=2.0, help="minutes of SUMO traffic per network")
+    p.add_argument("--epochs", type=int, default=8, help="training epochs of the tiny planner")
+    p.add_argument("--max-scenarios", type=int, default=6, help="closed-loop scenarios per planner and mode")
+    p.add_argument("--workers", type=int, default=1, help="> 1 evaluates on a local Ray")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func="diffplan.commands.demo:demo_cmd")
+
+
+def _experiment_parser(sub: argparse._SubParsersAction) -> None:
+    from diffplan.experiments.cells import TABLES
+
+    p = sub.add_parser("experiment", help="the paper's tables on the real-data benchmark (resumable, seeds, Ray)")
+    p.add_argument("table", choices=tuple(TABLES), help="which table of the paper")
+    p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset roots, recordings or files")
+    p.add_argument("-o", "--output", type=Path, required=True, help="experiment folder (shared by all tables)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per trained row (default 3; 1 with --quick)")
+    p.add_argument("--workers", type=int, default=1, help="> 1 runs trainings and evaluations on a local Ray")
+    p.add_argument("--ray-address", default=None, help="join an existing Ray cluster instead")
+    p.add_argument("--max-scenarios", type=int, default=None,
+                   help="limit the test split (round-robin over scenario types; default: all, 2 with --quick)")
+    p.add_argument("--quick", action="store_true", help="a tiny smoke configuration: 1 epoch, 2 scenarios of 6 s")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func="diffplan.commands.experiment:experiment_cmd")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="diffplan", description=__doc__)
     parser.add_argument("--debug", action="store_true", help="show tracebacks for input errors")
@@ -152,6 +181,8 @@ def build_parser() -> argparse.ArgumentParser:
     _train_parser(sub)
     _sil_parser(sub)
     _llm_parser(sub)
+    _demo_parser(sub)
+    _experiment_parser(sub)
     return parser
 
 

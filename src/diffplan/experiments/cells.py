@@ -1,0 +1,257 @@
+"""Experiment cells: one table row at one seed, with everything needed to compute it.
+
+A ``Cell`` is a dataset option set (``DataOptions``), an optional LLM stage (``LLMOptions``),
+training overrides for the planner preset, the evaluation planner with its options, and the
+closed-loop modes. Rule-based rows have no dataset and no seed (they are deterministic). The
+labels (``table``, ``variant``) are not part of ``Cell.spec(mode)``: two tables that hold the same
+computation (M2 and R0, M3 and the adaptive schedule, M1 and r = 50 m) share one result per mode.
+The scheduler's "interaction factor" of the paper is our ``conflicts`` factor (Eq. 7's N̄_conf).
+
+The six tables (``TABLES``) follow the paper's layout, row order and labels; ``Row.paper`` holds
+the paper's own numbers (nuPlan Hard20) for the side column. The paper's ablations are reactive
+(CLS-R: its M3 row equals the reactive table's 78.29), so they run in reactive mode here too.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from diffplan.errors import DiffplanError
+
+MODES = ("nonreactive", "reactive")
+NR, R = ("nonreactive",), ("reactive",)
+
+@dataclass(frozen=True)
+class DataOptions:
+    """Options of ``build_dataset``: augmentation mode, screening radius (m), the random selection
+    mode's seed and the steps between sample times."""
+
+    augment: str = "none"
+    radius: float = 50.0
+    seed: int = 0
+    sample_every: int = 10
+
+
+@dataclass(frozen=True)
+class LLMOptions:
+    """Stage 1 (alignment) of the LLM branch: ``train_alignment`` preset and settings."""
+
+    preset: str = "small"
+    epochs: int = 3
+    batch_size: int = 16
+    max_steps: int = -1
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Profile:
+    """The compute budget of a run: planner preset and training settings, LLM stage, test size.
+
+    ``max_scenarios`` 0 = every scenario of the hard split; ``per_type`` is the hard split's N;
+    ``sim_steps`` the simulated steps per scenario (150 = nuPlan's 15 s; fewer only for smoke runs)."""
+
+    name: str
+    preset: str = "tiny"
+    train: tuple[tuple[str, Any], ...] = (("epochs", 10), ("batch_size", 32), ("warmup_epochs", 1.0))
+    llm: LLMOptions = field(default_factory=LLMOptions)
+    sample_every: int = 10
+    max_scenarios: int = 0
+    per_type: int = 20
+    sim_steps: int = 150
+
+
+FULL = Profile("full")
+QUICK = Profile("quick", train=(("epochs", 1), ("batch_size", 32), ("warmup_epochs", 0.0)),
+                llm=LLMOptions(epochs=1, batch_size=16, max_steps=4), max_scenarios=2, sim_steps=60)
+
+
+@dataclass(frozen=True)
+class Cell:
+    table: str
+    variant: str
+    seed: int | None  # None: nothing trained, the cell is deterministic
+    planner: str  # a name of diffplan.evaluation.planners.PLANNERS
+    modes: tuple[str, ...]
+    data: DataOptions | None = None  # None: no training
+    llm: LLMOptions | None = None  # None: no semantic branch
+    preset: str = "tiny"
+    train: tuple[tuple[str, Any], ...] = ()  # planner training overrides (without the seed)
+    options: tuple[tuple[str, str], ...] = ()  # evaluation planner options (the LLM run is added at run time)
+
+    def __post_init__(self) -> None:
+        if not self.modes or any(m not in MODES for m in self.modes):
+            raise DiffplanError(f"cell {self.table}/{self.variant}: modes {self.modes} must be among {MODES}")
+        if (self.data is None) != (self.seed is None):
+            raise DiffplanError(f"cell {self.table}/{self.variant}: a trained cell has a seed, a rule-based one none")
+        if self.llm is not None and self.data is None:
+            raise DiffplanError(f"cell {self.table}/{self.variant}: the LLM stage needs a dataset")
+
+    @property
+    def trained(self) -> bool:
+        return self.data is not None
+
+    def training_overrides(self) -> dict[str, Any]:
+        """The planner's training overrides, seed included."""
+        return {**dict(self.train), "seed": self.seed}
+
+    def model_spec(self) -> dict[str, Any] | None:
+        """What determines the trained model (None for rule-based cells)."""
+        if self.data is None:
+            return None
+        return {"data": asdict(self.data), "llm": asdict(self.llm) if self.llm else None, "preset": self.preset,
+                "train": dict(sorted(self.training_overrides().items()))}
+
+    def spec(self, mode: str) -> dict[str, Any]:
+        """The full computation of this cell in one closed-loop mode, labels excluded (JSON-able)."""
+        if mode not in self.modes:
+            raise DiffplanError(f"cell {self.table}/{self.variant} does not run in {mode} mode")
+        return {"planner": self.planner, "mode": mode, "model": self.model_spec(),
+                "options": dict(sorted(self.options))}
+
+
+@dataclass(frozen=True)
+class Row:
+    """A row of a table in the paper's layout; ``paper`` maps mode -> (score, runtime ms or None)."""
+
+    variant: str
+    label: str
+    paper: dict[str, tuple[float, float | None]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class TableDef:
+    name: str
+    title: str
+    modes: tuple[str, ...]
+    columns: str  # "metrics" (score + metric columns), "runtime" (score + ms per step), "score"
+    rows: tuple[Row, ...]
+    label_header: str = "Description"
+
+
+def _p(nr: float | None = None, r: float | None = None, ms: float | None = None) -> dict[str, tuple[float,
+                                                                                                    float | None]]:
+    out: dict[str, tuple[float, float | None]] = {}
+    if nr is not None:
+        out["nonreactive"] = (nr, ms)
+    if r is not None:
+        out["reactive"] = (r, ms)
+    return out
+
+
+TABLES: dict[str, TableDef] = {t.name: t for t in (
+    TableDef("baselines", "Closed-loop baselines (paper Tables: non-reactive and reactive challenges)", MODES,
+             "metrics", (
+                 Row("Log replay", "the expert (reference; not in the paper)"),
+                 Row("IDM", "rule-based", _p(56.16, 62.26)),
+                 Row("PDM-Closed", "rule-based", _p(64.18, 62.26)),
+                 Row("IL w/o refine", "our M0, the PLUTO-style IL planner (paper: PLUTO w/o refine.*)",
+                     _p(74.26, 60.91)),
+                 Row("Ours", "our M3", _p(83.63, 78.29)),
+             ), label_header="Method"),
+    TableDef("components", "Ablation: components (paper: effects of each component, CLS-R)", R, "metrics", (
+        Row("M0", "IL Planner", _p(r=60.43)),
+        Row("M1", "M0 + Data Aug.", _p(r=65.60)),
+        Row("M2", "M1 + Diff. Opt.", _p(r=75.19)),
+        Row("M3*", "M2 + AsyncLLM w/o adaptive gate", _p(r=76.45)),
+        Row("M3", "M2 + AsyncLLM (Ours)", _p(r=78.29)),
+    ), label_header="Model"),
+    TableDef("residuals", "Ablation: residual categories of the differentiable optimizer (CLS-R)", R, "metrics", (
+        Row("R0", "None, full residual set", _p(r=75.19)),
+        Row("R1", "Efficiency residuals", _p(r=60.83)),
+        Row("R2", "Comfort residuals", _p(r=66.93)),
+        Row("R3", "Safety residuals", _p(r=65.69)),
+    ), label_header="Removed residual category"),
+    TableDef("schedules", "Ablation: LLM update schedules (CLS-R, runtime per planning step)", R, "runtime", (
+        Row("every-step", "Synchronous LLM, every step", _p(r=80.46, ms=477)),
+        Row("fixed-3", "Fixed high frequency LLM, 3 frames", _p(r=79.61, ms=237)),
+        Row("fixed-9", "Fixed medium frequency LLM, 9 frames", _p(r=76.74, ms=155)),
+        Row("fixed-29", "Fixed low frequency LLM, 29 frames", _p(r=75.33, ms=126)),
+        Row("adaptive", "Complexity-aware AsyncLLM, adaptive", _p(r=78.29, ms=172)),
+    ), label_header="Model, interval"),
+    TableDef("scheduler", "Ablation: the complexity-aware scheduler (CLS-R, runtime per planning step)", R,
+             "runtime", (
+                 Row("adaptive", "Default scheduler (0.35, 0.65)", _p(r=78.29, ms=172)),
+                 Row("adaptive-low", "Low thresholds (0.25, 0.55)", _p(r=78.83, ms=224)),
+                 Row("adaptive-high", "High thresholds (0.45, 0.75)", _p(r=75.63, ms=132)),
+                 Row("without-ttc", "w/o TTC factor", _p(r=70.74, ms=146)),
+                 Row("without-conflicts", "w/o interaction factor", _p(r=72.57, ms=138)),
+                 Row("without-navigation", "w/o navigation change factor", _p(r=75.21, ms=155)),
+                 Row("without-variation", "w/o scene variation factor", _p(r=76.46, ms=163)),
+             ), label_header="Setting"),
+    TableDef("augmentation", "Ablation: surrounding-agent-centric augmentation (M1, CLS-R)", R, "score", (
+        Row("random", "Selection rule: random selection", _p(r=61.35)),
+        Row("interaction", "Selection rule: interaction-aware selection", _p(r=65.60)),
+        Row("r=15", "Screening radius r = 15 m", _p(r=60.89)),
+        Row("r=25", "Screening radius r = 25 m", _p(r=62.54)),
+        Row("r=50", "Screening radius r = 50 m", _p(r=65.60)),
+        Row("r=75", "Screening radius r = 75 m", _p(r=65.83)),
+        Row("r=100", "Screening radius r = 100 m", _p(r=66.13)),
+    ), label_header="Group: setting"),
+)}
+
+#: the screening radii of the augmentation table's sweep, in row order
+RADII = (15.0, 25.0, 50.0, 75.0, 100.0)
+
+
+def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple[str, ...], *,
+             augment: str = "interaction", radius: float = 50.0, refine: bool = False, categories: str = "R0",
+             llm: bool = False, gate: bool = True, schedule: str = "adaptive") -> Cell:
+    """A learned-planner cell: the M0..M3 ladder and its ablations are switches of this one recipe."""
+    data = DataOptions(augment=augment, radius=radius, seed=seed if augment == "random" else 0,
+                       sample_every=profile.sample_every)
+    train: dict[str, Any] = dict(profile.train)
+    if refine:
+        train.update(refine=True, refine_categories=categories)
+    options: dict[str, str] = {}
+    llm_options = None
+    if llm:
+        from diffplan.model.semantics.encoder import FEATURE_DIM
+
+        train.update(semantic_dim=FEATURE_DIM, semantic_gate=gate)
+        llm_options = replace(profile.llm, seed=seed)
+        options["schedule"] = schedule
+    return Cell(table, variant, seed, "learned", modes, data=data, llm=llm_options, preset=profile.preset,
+                train=tuple(sorted(train.items())), options=tuple(sorted(options.items())))
+
+
+def _rule(table: str, variant: str, planner: str, modes: tuple[str, ...]) -> Cell:
+    return Cell(table, variant, None, planner, modes)
+
+
+def _row_cells(table: TableDef, row: Row, seeds: tuple[int, ...], profile: Profile) -> list[Cell]:
+    t, v, modes = table.name, row.variant, table.modes
+    rules = {"Log replay": "log-replay", "IDM": "idm", "PDM-Closed": "pdm-closed"}
+    if t == "baselines" and v in rules:
+        return [_rule(t, v, rules[v], modes)]
+    out = []
+    for s in seeds:
+        if t == "baselines":
+            cell = (_learned(t, v, s, profile, modes, augment="none") if v == "IL w/o refine"
+                    else _learned(t, v, s, profile, modes, refine=True, llm=True))
+        elif t == "components":
+            ladder: dict[str, dict[str, Any]] = {"M0": {"augment": "none"}, "M1": {}, "M2": {"refine": True},
+                                                 "M3*": {"refine": True, "llm": True, "gate": False},
+                                                 "M3": {"refine": True, "llm": True}}
+            kwargs = ladder[v]
+            cell = _learned(t, v, s, profile, modes, **kwargs)
+        elif t == "residuals":
+            cell = _learned(t, v, s, profile, modes, refine=True, categories=v)
+        elif t in ("schedules", "scheduler"):
+            cell = _learned(t, v, s, profile, modes, refine=True, llm=True, schedule=v)
+        elif v in ("random", "interaction"):
+            cell = _learned(t, v, s, profile, modes, augment=v)
+        else:
+            cell = _learned(t, v, s, profile, modes, radius=float(v.removeprefix("r=")))
+        out.append(cell)
+    return out
+
+
+def table_cells(name: str, seeds: int, profile: Profile = FULL) -> list[Cell]:
+    """Every cell of a table, rows in the paper's order, seeds 0 .. seeds-1 for trained rows."""
+    if name not in TABLES:
+        raise DiffplanError(f"unknown experiment {name!r}; known: {', '.join(TABLES)}")
+    if seeds < 1:
+        raise DiffplanError(f"--seeds {seeds}: at least one seed")
+    table = TABLES[name]
+    return [c for row in table.rows for c in _row_cells(table, row, tuple(range(seeds)), profile)]

@@ -1,0 +1,77 @@
+"""PNG plots: score vs runtime per planning step (LLM schedules, scheduler settings) and score vs
+screening radius (augmentation), ours (mean ± std over seeds) beside the paper's numbers."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from diffplan.experiments.cells import RADII, TableDef
+from diffplan.experiments.tables import RowValues, collect, mean_std
+
+if TYPE_CHECKING:
+    from diffplan.experiments.runner import Outcome
+
+
+def _mean_err(values: Sequence[float | None]) -> tuple[float, float]:
+    mean, std = mean_std([v for v in values if v is not None])
+    return mean, 0.0 if std is None else std
+
+
+def score_vs_runtime(rows: Sequence[RowValues], path: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ours, paper) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for r in rows:
+        x, xe = _mean_err(r.values("step_ms_p50"))
+        y, ye = _mean_err(r.values("score"))
+        ours.errorbar(x, y, xerr=xe, yerr=ye, fmt="o", capsize=3)
+        ours.annotate(r.variant, (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
+        if r.paper is not None and r.paper[1] is not None:
+            paper.plot(r.paper[1], r.paper[0], "s", color="grey")
+            paper.annotate(r.variant, (r.paper[1], r.paper[0]), textcoords="offset points", xytext=(5, 4), fontsize=8)
+    ours.set(title="diffplan (this benchmark)", xlabel="runtime per planning step (ms, median)", ylabel="score")
+    paper.set(title="paper (nuPlan Hard20)", xlabel="runtime (ms)", ylabel="score")
+    for ax in (ours, paper):
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def score_vs_radius(rows: Sequence[RowValues], path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_variant = {r.variant: r for r in rows}
+    sweep = [(rad, by_variant[f"r={rad:g}"]) for rad in RADII if f"r={rad:g}" in by_variant]
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    stats = [_mean_err(r.values("score")) for _, r in sweep]
+    ax.errorbar([rad for rad, _ in sweep], [m for m, _ in stats], yerr=[e for _, e in stats], fmt="o-", capsize=3,
+                label="diffplan (mean ± std over seeds)")
+    paper = [(rad, r.paper[0]) for rad, r in sweep if r.paper is not None]
+    ax.plot([p[0] for p in paper], [p[1] for p in paper], "s--", color="grey", label="paper (nuPlan Hard20)")
+    ax.set(xlabel="screening radius r (m)", ylabel="score (CLS-R)", title="M1: score vs screening radius")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_plots(table: TableDef, outcomes: Sequence[Outcome], out: Path) -> list[Path]:
+    rows = collect(table, outcomes)
+    if table.columns == "runtime":
+        return [score_vs_runtime(rows, out / f"{table.name}_score_vs_runtime.png", table.title)]
+    if table.name == "augmentation":
+        return [score_vs_radius(rows, out / f"{table.name}_score_vs_radius.png")]
+    return []

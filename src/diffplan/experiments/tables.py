@@ -1,0 +1,143 @@
+"""Markdown tables in the paper's layout: mean ± std over seeds, the paper's numbers beside.
+
+A value over several seeds reads ``mean ± std`` with the sample standard deviation (ddof = 1); a
+single value (a rule-based planner, or one seed) reads as the number alone. Scores are the
+benchmark score (mean CLS x 100 over the test scenarios); metric columns are each metric's mean
+score x 100; runtime is the mean over scenarios of the median planner step time (ms).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from diffplan.experiments.cells import TableDef
+
+if TYPE_CHECKING:
+    from diffplan.experiments.runner import Outcome
+
+#: the paper's metric columns, in its order
+COLUMNS = (("drivable_area_compliance", "Drivable"), ("driving_direction_compliance", "Direct."),
+           ("ego_is_comfortable", "Comf."), ("ego_progress_along_expert_route", "Prog."),
+           ("no_ego_at_fault_collisions", "Coll."), ("speed_limit_compliance", "Lim."),
+           ("time_to_collision_within_bound", "TTC"))
+MODE_TITLE = {"nonreactive": "non-reactive (CLS-NR)", "reactive": "reactive (CLS-R)"}
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
+    """Mean and sample standard deviation (None for fewer than two values)."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size == 0:
+        return float("nan"), None
+    return float(arr.mean()), (float(arr.std(ddof=1)) if arr.size > 1 else None)
+
+
+def fmt(values: Sequence[float | None], digits: int = 2) -> str:
+    """``mean ± std`` (or the single value; ``-`` when nothing scored)."""
+    kept = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    if not kept:
+        return "-"
+    mean, std = mean_std(kept)
+    return f"{mean:.{digits}f}" if std is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+@dataclass(frozen=True)
+class RowValues:
+    """One table row in one mode: the per-seed summaries in seed order."""
+
+    variant: str
+    label: str
+    mode: str
+    seeds: tuple[int | None, ...]
+    summaries: tuple[dict[str, Any], ...]
+    models: tuple[dict[str, Any] | None, ...]
+    paper: tuple[float, float | None] | None
+
+    def values(self, key: str) -> list[float | None]:
+        return [s.get(key) for s in self.summaries]
+
+    def metric(self, name: str) -> list[float | None]:
+        return [s["metrics"].get(name) for s in self.summaries]
+
+    def to_dict(self) -> dict[str, Any]:
+        scores = [v for v in self.values("score") if v is not None]
+        mean, std = mean_std(scores)
+        return {"variant": self.variant, "label": self.label, "mode": self.mode, "seeds": list(self.seeds),
+                "score": {"per_seed": self.values("score"), "mean": mean, "std": std},
+                "metrics": {m: self.metric(m) for m, _ in COLUMNS},
+                "step_ms_p50": self.values("step_ms_p50"), "num_scenarios": self.values("num_scenarios"),
+                "planner_failures": self.values("num_planner_failures"),
+                "train_samples": [m.get("train_samples") if m else None for m in self.models],
+                "paper": {"score": self.paper[0], "runtime_ms": self.paper[1]} if self.paper else None}
+
+
+def collect(table: TableDef, outcomes: Sequence[Outcome]) -> list[RowValues]:
+    """The table's rows (paper order) per mode, from the outcomes of its cells."""
+    out = []
+    for mode in table.modes:
+        for row in table.rows:
+            mine = sorted((o for o in outcomes if o.cell.table == table.name and o.cell.variant == row.variant
+                           and o.mode == mode), key=lambda o: -1 if o.cell.seed is None else o.cell.seed)
+            out.append(RowValues(row.variant, row.label, mode, tuple(o.cell.seed for o in mine),
+                                 tuple(o.summary for o in mine), tuple(o.model for o in mine), row.paper.get(mode)))
+    return out
+
+
+def _paper(p: tuple[float, float | None] | None, runtime: bool = False) -> str:
+    if p is None:
+        return "-"
+    if runtime:
+        return "-" if p[1] is None else f"{p[1]:.0f}"
+    return f"{p[0]:.2f}"
+
+
+def _seeds(r: RowValues) -> str:
+    return "-" if r.seeds == (None,) else str(len(r.seeds))
+
+
+def table_markdown(table: TableDef, rows: Sequence[RowValues]) -> str:
+    """The table body(ies): one per mode for metric tables, one for the others."""
+    parts = []
+    for mode in table.modes:
+        mine = [r for r in rows if r.mode == mode]
+        if table.columns == "metrics":
+            head = [table.label_header, "Description", "Score", *(c for _, c in COLUMNS), "seeds", "paper Score"]
+            body = [[r.variant, r.label, fmt(r.values("score")), *(fmt(r.metric(m), 1) for m, _ in COLUMNS),
+                     _seeds(r), _paper(r.paper)] for r in mine]
+        elif table.columns == "runtime":
+            head = [table.label_header, "Score", "Runtime (ms)", "seeds", "paper Score", "paper Runtime (ms)"]
+            body = [[f"{r.label} (`{r.variant}`)", fmt(r.values("score")), fmt(r.values("step_ms_p50"), 1), _seeds(r),
+                     _paper(r.paper), _paper(r.paper, runtime=True)] for r in mine]
+        else:
+            head = [table.label_header, "Score", "train samples", "seeds", "paper Score"]
+            body = [[r.label, fmt(r.values("score")), fmt([m.get("train_samples") if m else None for m in r.models], 0),
+                     _seeds(r), _paper(r.paper)] for r in mine]
+        align = ["---" if i < (2 if table.columns == "metrics" else 1) else "---:" for i in range(len(head))]
+        lines = ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|"]
+        lines += ["| " + " | ".join(cells) + " |" for cells in body]
+        title = f"**{MODE_TITLE[mode]}**\n\n" if len(table.modes) > 1 else ""
+        parts.append(title + "\n".join(lines))
+    return "\n\n".join(parts)
+
+
+def write_table(table: TableDef, outcomes: Sequence[Outcome], out: Path, info: dict[str, Any]) -> Path:
+    """``OUT/<table>.md`` and ``OUT/<table>.json``; returns the markdown path."""
+    rows = collect(table, outcomes)
+    n = sorted({int(s["num_scenarios"]) for r in rows for s in r.summaries})
+    m = info["machine"]
+    note = (f"Test scenarios per cell: {', '.join(map(str, n))}. Seeds: {info['seeds']} for trained rows "
+            f"('-' = deterministic rule-based planner). Profile: {info['profile']}. "
+            f"Machine: {m['cpu']}, {m['cores']} cores. Paper column: the paper's nuPlan Hard20 numbers "
+            "(another benchmark; compare directions, not values).")
+    md = f"## {table.title}\n\n{note}\n\n{table_markdown(table, rows)}\n"
+    path = out / f"{table.name}.md"
+    path.write_text(md)
+    (out / f"{table.name}.json").write_text(json.dumps({"table": table.name, "title": table.title, **info,
+                                                        "rows": [r.to_dict() for r in rows]}, indent=1))
+    return path

@@ -1,0 +1,86 @@
+"""End to end on generated SUMO traffic: a tiny ``baselines`` run (rule-based rows, the IL planner
+and M3 with its LLM stage), then resume: finished cells are skipped, a corrupted result is
+recomputed, and a recomputation on Ray gives the same per-scenario results."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from diffplan.cli import main
+from diffplan.experiments.cells import QUICK, LLMOptions
+from diffplan.experiments.runner import run_experiment
+from diffplan.experiments.store import ResultStore
+
+# two recordings (the dataset's rule sends the second to validation = the test scenarios),
+# one 3 s scenario, one epoch, a four-step LLM alignment
+PROFILE = replace(QUICK, name="test", max_scenarios=1, sim_steps=30,
+                  llm=LLMOptions(epochs=1, batch_size=8, max_steps=2),
+                  train=(("epochs", 1), ("batch_size", 16), ("warmup_epochs", 0.0), ("dim", 32), ("num_modes", 4),
+                         ("fourier_bands", 8)))
+
+
+@pytest.fixture(scope="module")
+def sumo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from diffplan.scenario import sumo_gen
+
+    logs = tmp_path_factory.mktemp("sumo")
+    for seed in (0, 1):
+        sumo_gen.generate("cross", logs, minutes=0.6, seed=seed)
+    return logs
+
+
+def test_baselines_end_to_end_and_resume(sumo: Path, tmp_path: Path) -> None:
+    out = tmp_path / "exp"
+    lines: list[str] = []
+    first = run_experiment("baselines", [sumo], out, seeds=1, progress=False, log=lines.append, profile=PROFILE)
+    assert first.computed == 10 and first.reused == 0  # 5 rows x 2 modes
+    split = json.loads((out / "benchmark" / "test_split.json").read_text())
+    assert len(split["scenario_ids"]) == 1 and all(i.startswith("cross_s1") for i in split["scenario_ids"])
+    rows = json.loads((out / "baselines.json").read_text())["rows"]
+    assert [(r["variant"], r["mode"]) for r in rows][:5] == [(v, "nonreactive") for v in (
+        "Log replay", "IDM", "PDM-Closed", "IL w/o refine", "Ours")]
+    by = {(r["variant"], r["mode"]): r for r in rows}
+    # log replay in non-reactive mode drives the expert's own future: nothing can be at fault
+    assert by[("Log replay", "nonreactive")]["metrics"]["no_ego_at_fault_collisions"] == [100.0]
+    assert all(r["num_scenarios"] == [1] and 0.0 <= r["score"]["mean"] <= 100.0 for r in rows)
+    assert by[("Ours", "reactive")]["train_samples"][0] > 0
+    # the learned rows ran the trained models: M3 with its semantic branch and LLM run
+    store = ResultStore(out / "results")
+    ours = next(o for o in first.outcomes if o.cell.variant == "Ours")
+    entry = store.get(ours.key)
+    assert entry is not None and "llm" in entry.payload["planner"]["options"]
+    assert entry.payload["planner"]["options"]["schedule"] == "adaptive"
+    md = first.markdown.read_text()
+    assert "| IDM | rule-based |" in md and "56.16" in md
+
+    again = run_experiment("baselines", [sumo], out, seeds=1, progress=False, log=lines.append, profile=PROFILE)
+    assert again.computed == 0 and again.reused == 10
+    assert [o.summary for o in again.outcomes] == [o.summary for o in first.outcomes]
+
+    idm = next(o for o in first.outcomes if o.cell.variant == "IDM" and o.mode == "nonreactive")
+    path = store.path(idm.key)
+    before = json.loads(path.read_text())["payload"]["results"]
+    path.write_text(path.read_text()[:100])  # corrupted
+    third = run_experiment("baselines", [sumo], out, seeds=1, workers=2, progress=False, log=lines.append,
+                           profile=PROFILE)
+    assert third.computed == 1 and third.reused == 9
+    assert any("unreadable" in ln for ln in lines)
+    after = json.loads(path.read_text())["payload"]["results"]
+    strip = ("planner_ms_p50", "planner_ms_p99")  # timings differ, outcomes must not
+    assert [{k: v for k, v in r.items() if k not in strip} for r in after] == [
+        {k: v for k, v in r.items() if k not in strip} for r in before]
+
+
+def test_cli_rejects_bad_requests(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["experiment", "components", "--data", str(tmp_path / "none"), "-o", str(tmp_path / "o")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["experiment", "components", "--data", str(tmp_path), "-o", str(tmp_path / "o"),
+                 "--seeds", "0"]) == 2
+    assert "at least one seed" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["experiment", "hard20", "--data", str(tmp_path), "-o", str(tmp_path / "o")])
+    assert not (tmp_path / "o").exists()

@@ -1,0 +1,78 @@
+"""Table formatting: mean ± sample std over seeds by hand, rows in the paper's order, the paper's
+side column, and the plots."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from diffplan.experiments.cells import TABLES, Cell, table_cells
+from diffplan.experiments.plots import write_plots
+from diffplan.experiments.runner import Outcome
+from diffplan.experiments.tables import COLUMNS, fmt, mean_std, write_table
+
+MACHINE = {"cpu": "test cpu", "cores": 2, "python": "3"}
+
+
+def test_mean_and_sample_std_by_hand() -> None:
+    assert mean_std([1.0, 2.0, 3.0]) == (2.0, 1.0)
+    assert mean_std([60.0, 64.0]) == (62.0, 2.8284271247461903)  # sqrt(8)
+    assert mean_std([5.0])[1] is None
+    assert fmt([1.0, 2.0, 3.0]) == "2.00 ± 1.00"
+    assert fmt([60.0, 64.0], 1) == "62.0 ± 2.8"
+    assert fmt([70.125]) == "70.12" or fmt([70.125]) == "70.13"
+    assert fmt([None, float("nan")]) == "-"
+    assert fmt([None, 4.0, 6.0]) == "5.00 ± 1.41"
+
+
+def summary(score: float, ms: float = 10.0) -> dict[str, Any]:
+    return {"score": score, "num_scenarios": 4, "num_planner_failures": 0, "step_ms_p50": ms, "step_ms_p99": ms,
+            "metrics": {m: score + 10 for m, _ in COLUMNS}}
+
+
+def outcomes(cells: list[Cell], score: dict[tuple[str, int | None], float]) -> list[Outcome]:
+    return [Outcome(c, m, f"k{i}", summary(score[(c.variant, c.seed)], 5.0 + (c.seed or 0)),
+                    {"train_samples": 100}, False) for i, c in enumerate(cells) for m in c.modes]
+
+
+def test_components_table_in_paper_layout(tmp_path: Path) -> None:
+    cells = table_cells("components", 3)
+    scores = {(c.variant, c.seed): 50.0 + 10 * ["M0", "M1", "M2", "M3*", "M3"].index(c.variant) + 2 * (c.seed or 0)
+              for c in cells}
+    md = write_table(TABLES["components"], outcomes(cells, scores), tmp_path,
+                     {"profile": "full", "seeds": 3, "machine": MACHINE}).read_text()
+    lines = [ln for ln in md.splitlines() if ln.startswith("| M") and not ln.startswith("| Model")]
+    assert [ln.split("|")[1].strip() for ln in lines] == ["M0", "M1", "M2", "M3*", "M3"]
+    m0 = [c.strip() for c in lines[0].split("|")[1:-1]]
+    # seeds 0, 1, 2 -> 50, 52, 54: mean 52, sample std 2; metric columns +10; paper 60.43
+    assert m0 == ["M0", "IL Planner", "52.00 ± 2.00", *["62.0 ± 2.0"] * 7, "3", "60.43"]
+    header = next(ln for ln in md.splitlines() if ln.startswith("| Model"))
+    assert [h.strip() for h in header.split("|")[1:-1]] == ["Model", "Description", "Score", "Drivable", "Direct.",
+                                                           "Comf.", "Prog.", "Coll.", "Lim.", "TTC", "seeds",
+                                                           "paper Score"]
+    assert "test cpu, 2 cores" in md
+    data = json.loads((tmp_path / "components.json").read_text())
+    assert data["rows"][4]["score"]["per_seed"] == [90.0, 92.0, 94.0] and data["rows"][4]["paper"]["score"] == 78.29
+
+
+def test_baselines_have_one_table_per_mode_and_runtime_tables_have_ms(tmp_path: Path) -> None:
+    cells = table_cells("baselines", 2)
+    md = write_table(TABLES["baselines"], outcomes(cells, {(c.variant, c.seed): 40.0 for c in cells}), tmp_path,
+                     {"profile": "quick", "seeds": 2, "machine": MACHINE}).read_text()
+    assert md.index("non-reactive (CLS-NR)") < md.index("reactive (CLS-R)")
+    idm = [ln for ln in md.splitlines() if ln.startswith("| IDM")]
+    assert [ln.split("|")[3].strip() for ln in idm] == ["40.00", "40.00"]  # deterministic: no ± part
+    assert [ln.split("|")[-3].strip() for ln in idm] == ["-", "-"]  # no seeds
+    assert [ln.split("|")[-2].strip() for ln in idm] == ["56.16", "62.26"]
+    sched = table_cells("schedules", 2)
+    out = outcomes(sched, {(c.variant, c.seed): 70.0 for c in sched})
+    md = write_table(TABLES["schedules"], out, tmp_path, {"profile": "quick", "seeds": 2, "machine": MACHINE})
+    row = next(ln for ln in md.read_text().splitlines() if "`every-step`" in ln)
+    assert [c.strip() for c in row.split("|")[2:-1]] == ["70.00 ± 0.00", "5.5 ± 0.7", "2", "80.46", "477"]
+    pngs = write_plots(TABLES["schedules"], out, tmp_path)
+    assert [p.name for p in pngs] == ["schedules_score_vs_runtime.png"]
+    assert pngs[0].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    aug = table_cells("augmentation", 1)
+    pngs = write_plots(TABLES["augmentation"], outcomes(aug, {(c.variant, c.seed): 60.0 for c in aug}), tmp_path)
+    assert [p.name for p in pngs] == ["augmentation_score_vs_radius.png"] and pngs[0].stat().st_size > 1000
