@@ -111,7 +111,12 @@ def _sil_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--namespace", default=None, help="topic namespace (default: a fresh private one; '' for none)")
     p.add_argument("--domain", type=int, default=0, help="DDS domain id")
     p.add_argument("--animate", default=None, help="scenario id to animate (default: the first)")
-    p.add_argument("--no-respawn", action="store_true", help="do not restart a planner node that dies")
+    p.add_argument("--no-respawn", action="store_true", help="do not restart a planner (or LLM) node that dies")
+    p.add_argument("--llm", default=None, metavar="LLM_RUN",
+                   help="also run the LLM node on this LLM run directory (`diffplan llm train`); a learned planner "
+                        "then takes its semantic features from it")
+    p.add_argument("--schedule", default=None,
+                   help="the LLM node's schedule (default: adaptive, the complexity-aware one)")
     p.add_argument("--format", dest="fmt")
     p.add_argument("-o", "--output", type=Path, default=None, help="output folder (default: ./sil-<time>)")
     p.set_defaults(func="diffplan.commands.sil:sil_cmd")

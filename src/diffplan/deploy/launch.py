@@ -6,8 +6,8 @@ when it fails (non-zero exit or a signal) while the main node runs (up to ``max_
 treats the failure of any other node as a failure of the launch; a node that exits with 0 has
 chosen to stop and is left stopped. ``run_until`` waits for the main node (the world) to exit,
 then stops the others: SIGTERM, and SIGKILL after a grace period; every process it started is
-reaped before it returns, so none is left behind. An LLM node is one more NodeSpec (for example
-``respawn=True``, like the planner) and needs no change here.
+reaped before it returns, so none is left behind. The LLM node is one more NodeSpec with
+``respawn=True``, like the planner.
 """
 
 from __future__ import annotations

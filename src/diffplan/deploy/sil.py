@@ -1,4 +1,4 @@
-"""Software-in-the-loop runs: the world and planner nodes as processes, then scores and a report.
+"""Software-in-the-loop runs: the world, planner (and LLM) nodes as processes, then scores and a report.
 
 ``run_sil`` loads the scenarios (to fail fast on a bad id, and to score afterwards), starts the
 nodes with the :class:`~diffplan.deploy.launch.Launcher`, waits for the world to finish, scores
@@ -20,7 +20,18 @@ Definitions used in the report:
 - latency: from the world publishing the state a plan was made from to the world first applying
   that plan (both wall clocks of one host).
 
-The LLM node does not exist yet (issue #7): ``llm_kill_recovered`` is None.
+With an LLM run (``SilRun.llm``) the LLM node runs as a third process, restarted like the planner
+when it dies. A learned planner then takes its features from that node (its own in-process LLM is
+turned off with ``llm=none`` unless the planner options name one). The report gives the node's
+feature updates, LLM calls and time, and its restarts.
+
+LLM-kill fault (``SilRun.kill_llm_after``): once that many features have been seen on the semantic
+topic, the LLM node gets SIGKILL; a tap in this process records every feature and trajectory.
+``llm_kill_recovered`` is True when (a) the launcher restarted the node, (b) a feature from a new
+writer session with a later (episode, iteration) than any before the kill arrived, (c) the planner
+node accepted features after the kill (its ``feature_updates`` exceed the features published before
+it), and (d) the planner kept its rate during the outage: trajectories from the kill to the first
+new feature at >= 80 % of the configured ``planner_hz`` (4 Hz at 5 Hz). Without the fault it is None.
 """
 
 from __future__ import annotations
@@ -28,7 +39,11 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import secrets
+import signal
+import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -54,6 +69,25 @@ STUCK_EXPERT_MOVE = 3.0  #: m
 
 
 @dataclass(frozen=True)
+class LlmSpec:
+    """The LLM node: an LLM run directory behind a named schedule. ``checkpoint``: the planner
+    checkpoint the node checks the run against (default: the learned planner's own)."""
+
+    run: str
+    schedule: str = "adaptive"
+    checkpoint: str | None = None
+    respawn: bool = True
+
+    def validate(self) -> None:
+        """Fail before any process starts: an unknown schedule or a missing / altered run."""
+        from diffplan.model.semantics.run import run_digest
+        from diffplan.model.semantics.scheduler import get_schedule
+
+        get_schedule(self.schedule)
+        run_digest(self.run)
+
+
+@dataclass(frozen=True)
 class SilRun:
     """One SIL run: scenarios by id within ``data``, a planner, and where results go."""
 
@@ -67,6 +101,8 @@ class SilRun:
     respawn_planner: bool = True
     animate: str | None = None  #: scenario id to animate (default: the first)
     animation: bool = True  #: write the rollout animation
+    llm: LlmSpec | None = None  #: run the LLM node too
+    kill_llm_after: int | None = None  #: fault: SIGKILL the LLM node after this many features
 
     def refs(self) -> list[ScenarioRef]:
         return [ScenarioRef(s, self.data, self.fmt) for s in self.scenario_ids]
@@ -108,8 +144,16 @@ class SilReport:
     out_dir: Path
 
 
+def planner_options(run: SilRun) -> tuple[tuple[str, str], ...]:
+    """The planner's options; with an LLM node, a learned planner without its own LLM (``llm=none``)."""
+    opts = run.planner.options
+    if run.llm is not None and run.planner.name == "learned" and "llm" not in dict(opts):
+        opts = (*opts, ("llm", "none"))
+    return opts
+
+
 def node_specs(run: SilRun, config_path: Path) -> list[NodeSpec]:
-    """The world and planner node command lines (an LLM node will be one more spec)."""
+    """The world, planner and (with ``run.llm``) LLM node command lines."""
     cfg = ["--config", str(config_path)]
     world = ["--data", *run.data, "--scenario", *run.scenario_ids, "--seconds", str(run.seconds),
              "-o", str(run.out_dir / "world"), *cfg]
@@ -118,10 +162,98 @@ def node_specs(run: SilRun, config_path: Path) -> list[NodeSpec]:
     planner = ["--planner", run.planner.name, "--stats", str(run.out_dir / "planner" / "stats-{pid}.json"), *cfg]
     if run.planner.checkpoint:
         planner += ["--checkpoint", run.planner.checkpoint]
-    for k, v in run.planner.options:
+    for k, v in planner_options(run):
         planner += ["--option", f"{k}={v}"]
-    return [NodeSpec("world", "diffplan.deploy.world_node", tuple(world)),
-            NodeSpec("planner", "diffplan.deploy.planner_node", tuple(planner), respawn=run.respawn_planner)]
+    specs = [NodeSpec("world", "diffplan.deploy.world_node", tuple(world)),
+             NodeSpec("planner", "diffplan.deploy.planner_node", tuple(planner), respawn=run.respawn_planner)]
+    if run.llm is not None:
+        llm = ["--llm", run.llm.run, "--schedule", run.llm.schedule, "--stats",
+               str(run.out_dir / "llm" / "stats-{pid}.json"), *cfg]
+        checkpoint = run.llm.checkpoint or (run.planner.checkpoint if run.planner.name == "learned" else None)
+        if checkpoint:
+            llm += ["--checkpoint", checkpoint]
+        specs.append(NodeSpec("llm", "diffplan.deploy.llm_node", tuple(llm), respawn=run.llm.respawn))
+    return specs
+
+
+class LlmKill:
+    """The LLM-kill fault: SIGKILL the LLM node once ``after`` features were published, and record
+    every feature (arrival time, writer session, episode, iteration) and trajectory arrival."""
+
+    def __init__(self, cfg: DeployConfig, after: int) -> None:
+        self.cfg = cfg
+        self.after = after
+        self.features: list[tuple[float, int, int, int]] = []
+        self.trajectories: list[float] = []
+        self.killed_at: float | None = None
+        self.killed_pid: int | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error = ""
+
+    def start(self, launcher: Launcher) -> None:
+        from diffplan.deploy import messages as msg
+        from diffplan.deploy.dds import Bus
+
+        tap = Bus(self.cfg)  # created here, so that it has matched before the nodes publish
+        features = tap.inbox("semantic_feature", msg.SemanticFeatureMsg, msg.decode_semantic_feature, admit=False)
+        plans = tap.inbox("trajectory", msg.TrajectoryMsg, msg.decode_trajectory, admit=False)
+
+        def watch() -> None:
+            try:
+                observe()
+            except Exception as exc:  # reported in the result; the run itself goes on
+                self.error = f"{type(exc).__name__}: {exc}"
+
+        def observe() -> None:
+            while not self._stop.is_set():
+                tap.wait(0.05)
+                now = time.monotonic()
+                self.trajectories.extend(now for _ in plans.poll())
+                self.features.extend((now, f.meta.session, f.episode, f.iteration) for f in features.poll())
+                if self.killed_at is None and len(self.features) >= self.after:
+                    pid = launcher.pid("llm")
+                    if pid is None:
+                        continue
+                    try:
+                        os.kill(pid, signal.SIGKILL)
+                    except ProcessLookupError:
+                        continue
+                    self.killed_at, self.killed_pid = time.monotonic(), pid
+
+        self._thread = threading.Thread(target=watch, name="llm-kill", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+
+    def result(self, planner_stats: Sequence[dict[str, Any]], restarts: int, planner_hz: float) -> dict[str, Any]:
+        """The recovery figures and the verdict (see the module docstring)."""
+        out: dict[str, Any] = {"kill_after_features": self.after, "killed": self.killed_at is not None,
+                               "llm_restarts": restarts, "recovered": False, "tap_error": self.error or None}
+        if self.killed_at is None:
+            return out
+        t_kill = self.killed_at
+        before = [f for f in self.features if f[0] <= t_kill]
+        sessions = {f[1] for f in before}
+        last = max(((f[2], f[3]) for f in before), default=(-1, -1))
+        fresh = [f for f in self.features if f[0] > t_kill and f[1] not in sessions and (f[2], f[3]) > last]
+        updates = sum(int(s.get("feature_updates", 0)) for s in planner_stats)
+        out.update(features_before_kill=len(before), last_before_kill=list(last),
+                   features_after_restart=len(fresh), planner_feature_updates=updates,
+                   planner_updates_after_kill=updates - len(before))
+        if not fresh:
+            return out
+        t_back = fresh[0][0]
+        window = [t for t in self.trajectories if t_kill < t <= t_back]
+        gaps = np.diff([t_kill, *window, t_back])
+        hz = len(window) / (t_back - t_kill) if t_back > t_kill else 0.0
+        out.update(first_after_restart=[fresh[0][2], fresh[0][3]], outage_s=t_back - t_kill, outage_planner_hz=hz,
+                   outage_max_gap_s=float(gaps.max()))
+        out["recovered"] = bool(restarts >= 1 and updates > len(before) and hz >= 0.8 * planner_hz)
+        return out
 
 
 def unique_namespace(cfg: DeployConfig) -> DeployConfig:
@@ -134,24 +266,39 @@ def run_sil(run: SilRun, library: ScenarioLibrary | None = None,
     """Run, score, report. ``on_launch`` is called with the launcher once the nodes are started."""
     library = library or ScenarioLibrary()
     scenarios = {r.scenario_id: library.get(r) for r in run.refs()}  # a bad id fails here, before any process
+    if run.llm is not None:
+        run.llm.validate()
+    elif run.kill_llm_after is not None:
+        raise DataError("<sil run>", "kill_llm_after", run.kill_llm_after, "the LLM-kill fault needs an LLM node")
     run.out_dir.mkdir(parents=True, exist_ok=True)
     config_path = run.out_dir / "deploy.json"
     config_path.write_text(run.deploy.to_json())
     budget = len(run.scenario_ids) * (run.seconds + run.deploy.startup_timeout_s) + 60.0
+    fault = LlmKill(run.deploy, run.kill_llm_after) if run.kill_llm_after is not None else None
     with Launcher(run.out_dir / "logs") as launcher:
-        for spec in node_specs(run, config_path):
-            launcher.start(spec)
-        if on_launch is not None:
-            on_launch(launcher)
-        launch = launcher.run_until("world", budget)
+        try:
+            if fault is not None:
+                fault.start(launcher)
+            for spec in node_specs(run, config_path):
+                launcher.start(spec)
+            if on_launch is not None:
+                on_launch(launcher)
+            launch = launcher.run_until("world", budget)
+        finally:
+            if fault is not None:
+                fault.stop()
     raw = _read_json(run.out_dir / "world" / "world_results.json", [])
     planner_stats = [_read_json(p, {}) for p in sorted((run.out_dir / "planner").glob("stats-*.json"))]
+    llm_stats = [_read_json(p, {}) for p in sorted((run.out_dir / "llm").glob("stats-*.json"))]
     episodes, logs = [], []
     for rec in raw:
         sim_log = load_rollout(run.out_dir / "world" / rec["rollout"], scenarios[rec["scenario_id"]])
         episodes.append(judge(sim_log, rec))
         logs.append(sim_log)
-    summary = summarize(episodes, planner_stats, launch, run)
+    summary = summarize(episodes, planner_stats, launch, run, llm_stats)
+    if fault is not None:
+        summary["llm_fault"] = fault.result(planner_stats, launch.respawns.get("llm", 0), run.deploy.planner_hz)
+        summary["llm_kill_recovered"] = summary["llm_fault"]["recovered"]
     write_json(run.out_dir / "summary.json", summary)
     report = SilReport(tuple(episodes), summary, launch, run.out_dir)
     animated = _animate(run, episodes, logs)
@@ -229,8 +376,21 @@ def _mean(values: Sequence[float]) -> float | None:
     return float(np.mean(values)) if len(values) else None
 
 
+def _llm_summary(run: SilRun, llm_stats: Sequence[dict[str, Any]], launch: LaunchResult) -> dict[str, Any]:
+    if run.llm is None:
+        return {"llm_node": "absent (run with an LLM run to start it)", "llm_updates": None, "llm_restarts": None,
+                "llm_ms_p50": None, "llm_skipped_iterations": None}
+    llm_ms = [float(u[4]) for s in llm_stats for u in s.get("updates", [])]
+    updates = sum(int(s.get("published", 0)) for s in llm_stats)
+    restarts = launch.respawns.get("llm", 0)
+    text = (f"{Path(run.llm.run).name}, schedule {run.llm.schedule}: {updates} feature updates from "
+            f"{len(llm_stats)} process(es), {restarts} restart(s)")
+    return {"llm_node": text, "llm_updates": updates, "llm_restarts": restarts, "llm_ms_p50": _pct(llm_ms, 50),
+            "llm_skipped_iterations": sum(int(s.get("skipped", 0)) for s in llm_stats)}
+
+
 def summarize(episodes: Sequence[EpisodeResult], planner_stats: Sequence[dict[str, Any]], launch: LaunchResult,
-              run: SilRun) -> dict[str, Any]:
+              run: SilRun, llm_stats: Sequence[dict[str, Any]] = ()) -> dict[str, Any]:
     n = len(episodes)
     wall = sum(e.wall_s for e in episodes)
     latency = [x for e in episodes for x in e.latency_ms]
@@ -265,7 +425,8 @@ def summarize(episodes: Sequence[EpisodeResult], planner_stats: Sequence[dict[st
         "late_world_ticks": sum(e.late_ticks for e in episodes),
         "planner_restarts": launch.respawns.get("planner", 0),
         "rejected_messages": rejected,
-        "llm_node": "absent (issue #7: the semantic pipeline does not exist yet)",
+        **_llm_summary(run, llm_stats, launch),
+        "planner_ticks_with_feature": sum(int(s.get("ticks_with_feature", 0)) for s in planner_stats),
         "llm_kill_recovered": None,
         "launch_failure": launch.failure or None,
         "namespace": run.deploy.namespace,
@@ -313,11 +474,15 @@ def write_report(report: SilReport, console: Console | None = None, animation: P
     for key in ("success_rate", "collision_rate", "at_fault_collision_rate", "mean_traversal_s", "score",
                 "planner_hz", "deadline_misses", "planner_ticks", "planner_compute_ms_p50", "planner_compute_ms_p99",
                 "latency_ms_p50", "latency_ms_p90", "latency_ms_p99", "latency_ms_max", "realtime_factor",
-                "stale_steps", "fallback_steps", "late_world_ticks", "planner_restarts", "llm_kill_recovered"):
+                "stale_steps", "fallback_steps", "late_world_ticks", "planner_restarts", "llm_updates",
+                "llm_restarts", "llm_ms_p50", "planner_ticks_with_feature", "llm_kill_recovered"):
         v = s[key]
         totals.add_row(key, "null" if v is None else _fmt(v) if isinstance(v, float) else str(v))
     totals.add_row("rejected_messages", json.dumps(s["rejected_messages"]))
     totals.add_row("llm_node", s["llm_node"])
+    if "llm_fault" in s:
+        totals.add_row("llm_fault", json.dumps({k: round(v, 3) if isinstance(v, float) else v
+                                                for k, v in s["llm_fault"].items()}))
     if s["launch_failure"]:
         totals.add_row("launch_failure", s["launch_failure"])
     if animation is not None:

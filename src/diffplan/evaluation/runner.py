@@ -17,6 +17,7 @@ import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -70,6 +71,11 @@ def _evaluate_only(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> Sce
     return evaluate_scenario(scenario, spec, cfg)[0]
 
 
+@lru_cache(maxsize=1)
+def _process_token() -> str:
+    return secrets.token_hex(32)
+
+
 @contextmanager
 def local_ray(workers: int, address: str | None = None) -> Iterator[Any]:
     """A Ray runtime: join ``address``, or start a private local one bound to 127.0.0.1 whose
@@ -84,8 +90,9 @@ def local_ray(workers: int, address: str | None = None) -> Iterator[Any]:
             ray.shutdown()
         return
     tmp = tempfile.mkdtemp(prefix="diffplan-ray-")
-    # token auth with a per-run token held only in the environment (no ~/.ray/auth_token file)
-    env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    # token auth with a per-process token held only in the environment (no ~/.ray/auth_token file);
+    # one per process, because Ray's core keeps the first token it loaded for later runtimes too
+    env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": _process_token()}
     saved = {k: os.environ.get(k) for k in env}
     os.environ.update(env)
     import ray

@@ -14,6 +14,12 @@ With a semantic source (M3 / M3*: options ``llm=LLM_RUN`` and ``schedule=NAME``)
 gets F_sem from the frozen LLM behind the complexity-aware scheduler: the LLM runs inside the step
 only when the schedule calls it, otherwise the last (possibly stale) feature is reused, exactly as
 in deployment; its time is part of the step the simulator measures.
+
+In deployment the LLM may run in its own process instead (``diffplan.deploy.llm_node``): the planner
+node hands each step's newest feature to ``set_semantic_feature``. From the first remote feature on
+the remote one is used instead of the in-process source, and None (no feature, or one too old)
+runs the model without the semantic token (the semantic branch is skipped, as for a model without
+one). A planner trained without semantics (``semantic_dim`` = 0) ignores remote features.
 """
 
 from __future__ import annotations
@@ -87,6 +93,9 @@ class LearnedPlanner(Planner):
         self._init: PlannerInitialization | None = None
         self.last_output: PlannerOutput | None = None
         self.timings: list[tuple[float, float]] = []  # (features ms, model ms) per step
+        self._remote = False  # whether F_sem comes from set_semantic_feature (an LLM node)
+        self._remote_feature: torch.Tensor | None = None  # (1, 1, D) or None: the no-feature path
+        self.remote_feature_age_s: float | None = None  # the age of the remote feature given last
 
     @staticmethod
     def from_checkpoint(path: str, **options: Any) -> LearnedPlanner:
@@ -128,8 +137,21 @@ class LearnedPlanner(Planner):
 
     def initialize(self, init: PlannerInitialization) -> None:
         self._init = init
+        self._remote, self._remote_feature, self.remote_feature_age_s = False, None, None
         if self.semantic is not None:
             self.semantic.reset()
+
+    def set_semantic_feature(self, feature: NDArray[np.float32] | None, age_s: float | None) -> None:
+        """F_sem (D,) computed elsewhere, ``age_s`` seconds old, for the next step; None: no usable
+        feature (the step then runs without the semantic token). A feature whose width is not the
+        model's ``semantic_dim`` makes the next step raise (a misconfigured deployment)."""
+        if feature is not None:
+            vec = np.asarray(feature, dtype=np.float32).reshape(-1)
+            self._remote_feature = torch.from_numpy(vec.copy()).to(self.device)[None, None]
+            self._remote = True
+        else:
+            self._remote_feature = None
+        self.remote_feature_age_s = age_s
 
     def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
         from diffplan.features.builder import features_from_sim
@@ -144,7 +166,9 @@ class LearnedPlanner(Planner):
         centre = e.center(self._init.vehicle)[0]
         origin = np.array([centre[0], centre[1], float(e.heading[0])])
         semantic = None
-        if self.semantic is not None:
+        if self._remote:
+            semantic = self._remote_feature
+        elif self.semantic is not None:
             from diffplan.model.semantics.scheduler import StepContext
 
             ctx = StepContext(inp.iteration, feats, batch, self._init.map, self._init.route, origin, inp.traffic_lights)
