@@ -1,6 +1,6 @@
 """Trajectory refinement: ours (banded LM) vs Theseus 0.2.3's LevenbergMarquardt, side by side.
 
-Usage: python benchmarks/trajopt.py [--quick] [--threads N]
+Usage: OPENBLAS_NUM_THREADS=1 python benchmarks/trajopt.py [--quick] [--threads N]
 
 Both solve the same real-data problems (Argoverse 2 sample, tests/model/optimizer_scenes.py)
 with the paper's LM options and unrolled backward; the Theseus objective is the independent
@@ -8,19 +8,28 @@ reference of tests/model/test_theseus_agreement.py (AutoDiffCostFunctions, dense
 Timings are float32, median of a few repeats after one warm-up, on one machine in one run, as
 wall-clock and as process CPU time (the latter is robust to other jobs on a shared machine):
 "fwd" is the forward pass with autograd recording, "fwd+bwd" adds the backward of a loss on
-the solution; ``b1_refine_ms`` is our batch-1 inference refinement (no autograd). Solution and
+the solution (both timed within the same calls); ``b1_refine_ms`` is our batch-1 inference
+refinement (no autograd: the numpy float64 fast path of ``optimizer/fast.py``),
+``b1_refine_torch_ms`` the same refinement on the torch path. Our linear solve is LAPACK's
+banded Cholesky on the CPU (``linear_solver="auto"``); the inference table also times the torch
+block-banded and dense solves. BLAS runs on one thread (``OPENBLAS_NUM_THREADS`` defaults to 1
+here, set before numpy loads). Solution and
 gradient differences are measured in float64 (in float32 the late LM steps are too badly
 conditioned, ~1e9, to compare trajectories to better than centimetres). The full run times
-Theseus at batch 1 and 128; ``--quick`` at batch 1 and 8 with fewer repeats (the b128 speed-up
-keys then hold the speed-up at batch 8, see ``speedup_batch``). The last line is ``RESULT {json}``.
+Theseus at batch 1 and 128; ``--quick`` (under a minute) only at batch 4 with one repeat (the
+b128 speed-up keys then hold the speed-up at batch 4, see ``speedup_batch``). The last line is ``RESULT {json}``.
 """
 
 from __future__ import annotations
 
+import os
+
+# one BLAS thread (LAPACK's banded solve is sequential anyway); must be set before numpy loads
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import dataclasses
 import json
-import os
 import statistics
 import sys
 import time
@@ -73,36 +82,39 @@ def median_ms(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     return 1000.0 * statistics.median(wall), 1000.0 * statistics.median(cpu)
 
 
-def ours_runner(problem: RefinementProblem, expert: torch.Tensor, weights: torch.Tensor, lm: LMConfig,
-                backward: bool) -> Callable[[], Any]:
-    refiner = TrajectoryRefiner(lm_config=lm)
+Times = tuple[float, float, float, float]  # fwd wall, fwd CPU, fwd+bwd wall, fwd+bwd CPU (ms)
 
-    def run() -> None:
+
+def fwd_bwd_ms(forward: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], problem: RefinementProblem,
+               expert: torch.Tensor, weights: torch.Tensor, repeats: int) -> Times:
+    """Medians over ``repeats`` calls after one warm-up of the forward pass (autograd recording)
+    and of forward + backward of a loss on the solution, both timed within the same call."""
+    samples: list[Times] = []
+    for _ in range(repeats + 1):
         init = problem.init.clone().requires_grad_(True)
         w = weights.clone().requires_grad_(True)
-        result = refiner(problem.with_init(init), CostWeights(w, ALL_ON))
-        if backward:
-            loss_on(result.trajectory, expert).backward()
+        start, start_cpu = time.perf_counter(), time.process_time()
+        solution = forward(init, w)
+        mid, mid_cpu = time.perf_counter(), time.process_time()
+        loss_on(solution, expert).backward()
+        end, end_cpu = time.perf_counter(), time.process_time()
+        samples.append((mid - start, mid_cpu - start_cpu, end - start, end_cpu - start_cpu))
+    return tuple(1000.0 * statistics.median(s[k] for s in samples[1:]) for k in range(4))  # type: ignore[return-value]
 
-    return run
+
+def ours_forward(problem: RefinementProblem, lm: LMConfig) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    refiner = TrajectoryRefiner(lm_config=lm)
+    return lambda init, w: refiner(problem.with_init(init), CostWeights(w, ALL_ON)).trajectory
 
 
-def theseus_runner(problem: RefinementProblem, expert: torch.Tensor, weights: torch.Tensor, lm: LMConfig,
-                   backward: bool) -> Callable[[], Any]:
+def theseus_forward(problem: RefinementProblem, lm: LMConfig) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
     layer, aux = build_theseus_layer(problem, lm)
-
-    def run() -> None:
-        init = problem.init.clone().requires_grad_(True)
-        w = weights.clone().requires_grad_(True)
-        solution = theseus_solve(layer, aux, init, w, lm)
-        if backward:
-            loss_on(solution, expert).backward()
-
-    return run
+    return lambda init, w: theseus_solve(layer, aux, init, w, lm)
 
 
-def inference_ms(problem: RefinementProblem, weights: torch.Tensor, lm: LMConfig, repeats: int) -> tuple[float, float]:
-    refiner = TrajectoryRefiner(lm_config=lm)
+def inference_ms(problem: RefinementProblem, weights: torch.Tensor, lm: LMConfig, repeats: int,
+                 fast_path: bool = True) -> tuple[float, float]:
+    refiner = TrajectoryRefiner(lm_config=lm, fast_path=fast_path)
     cw = CostWeights(weights, ALL_ON)
 
     def run() -> None:
@@ -135,15 +147,15 @@ def agreement(problem: RefinementProblem, expert: torch.Tensor, weights: torch.T
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer repeats; Theseus only at batch 1 and 8")
+    parser.add_argument("--quick", action="store_true", help="under a minute: one repeat, batch 4 only")
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(), help="torch intra-op threads")
     default_data = Path(os.environ.get("DIFFPLAN_DATA", REPO.parent / "shared" / "data"))
     parser.add_argument("--data", type=Path, default=default_data, help="the shared data folder")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
-    repeats = 2 if args.quick else 5
+    repeats = 1 if args.quick else 5
     th_repeats = 1 if args.quick else 3
-    big, th_big = 128, (8 if args.quick else 128)
+    big, th_big = (4, 4) if args.quick else (128, 128)
 
     scenes = build_scenes(args.data, current_steps=(10, 15, 20, 25, 29), seeds=tuple(range(26)), dtype=torch.float32)
     problem, expert = subset(scenes.problem, big), scenes.expert[:big]
@@ -155,29 +167,33 @@ def main() -> None:
     # our linear solver per batch size: where is the dense Cholesky faster?
     print(f"threads={args.threads}  problems: {big} real scenes (AV2 sample, 5 current steps x noise seeds), "
           f"T=80, P={problem.ref_xy.shape[1]}, N={problem.num_agents}")
-    print("\nour inference time by linear solver, wall / CPU ms (no autograd)")
-    for b in (1, 4, 16, 128):
+    print(f"OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
+    print("\nour inference time by linear solver, wall / CPU ms (no autograd; torch path, also at B=1)")
+    for b in (1, 4) if args.quick else (1, 4, 16, 128):
         p, w = subset(problem, b), weights[:b]
         nan = (float("nan"), float("nan"))
-        dense = inference_ms(p, w, dataclasses.replace(lm, linear_solver="dense"), repeats) if b <= 16 else nan
-        banded = inference_ms(p, w, dataclasses.replace(lm, linear_solver="banded"), repeats)
-        print(f"  B={b:4d}  dense {dense[0]:8.1f} / {dense[1]:8.1f}   banded {banded[0]:8.1f} / {banded[1]:8.1f}")
-        raw[f"ours_b{b}_infer_dense_ms"], raw[f"ours_b{b}_infer_banded_ms"] = dense[0], banded[0]
-    raw["b1_refine_ms"], raw["b1_refine_cpu_ms"] = inference_ms(subset(problem, 1), weights[:1], lm, repeats * 4)
+        times = {solver: inference_ms(p, w, dataclasses.replace(lm, linear_solver=solver), repeats, fast_path=False)
+                 if solver != "dense" or b <= 16 else nan for solver in ("lapack", "banded", "dense")}
+        print(f"  B={b:4d}  " + "   ".join(f"{k} {v[0]:8.1f} / {v[1]:8.1f}" for k, v in times.items()))
+        for solver, (wall, _) in times.items():
+            raw[f"ours_b{b}_infer_{solver}_ms"] = wall
+    one, w1 = subset(problem, 1), weights[:1]
+    raw["b1_refine_ms"], raw["b1_refine_cpu_ms"] = inference_ms(one, w1, lm, repeats * 10)
+    raw["b1_refine_torch_ms"], raw["b1_refine_torch_cpu_ms"] = inference_ms(one, w1, lm, repeats * 2, fast_path=False)
 
-    for b in sorted({1, th_big, big}):
+    for b in sorted({1, th_big, big} - ({1} if args.quick else set())):
         p, e, w = subset(problem, b), expert[:b], weights[:b]
-        for name, runner, reps in (("ours", ours_runner, repeats), ("theseus", theseus_runner, th_repeats)):
+        for name, forward, reps in (("ours", ours_forward, repeats), ("theseus", theseus_forward, th_repeats)):
             if name == "theseus" and b not in (1, th_big):
                 continue
-            fwd = median_ms(runner(p, e, w, lm, backward=False), reps)
-            fwd_bwd = median_ms(runner(p, e, w, lm, backward=True), reps)
+            timed = fwd_bwd_ms(forward(p, lm), p, e, w, reps)
+            fwd, fwd_bwd = (timed[0], timed[1]), (timed[2], timed[3])
             rows.append((name, b, fwd, fwd_bwd))
-            raw[f"{name}_b{b}_fwd_ms"], raw[f"{name}_b{b}_fwd_bwd_ms"] = fwd[0], fwd_bwd[0]
-            raw[f"{name}_b{b}_fwd_cpu_ms"], raw[f"{name}_b{b}_fwd_bwd_cpu_ms"] = fwd[1], fwd_bwd[1]
+            raw[f"{name}_b{b}_fwd_ms"], raw[f"{name}_b{b}_fwd_cpu_ms"] = fwd
+            raw[f"{name}_b{b}_fwd_bwd_ms"], raw[f"{name}_b{b}_fwd_bwd_cpu_ms"] = fwd_bwd
             print(f"  timed {name} B={b}: fwd {fwd[0]:.1f} ms, fwd+bwd {fwd_bwd[0]:.1f} ms", flush=True)
 
-    diff_batch = 8 if args.quick else 32
+    diff_batch = 4 if args.quick else 32
     sol_diff, grad_diff = agreement(subset(problem, diff_batch), expert[:diff_batch], weights[:diff_batch], lm)
 
     print("\n| solver  | batch | fwd wall (ms) | fwd+bwd wall (ms) | fwd CPU (ms) | fwd+bwd CPU (ms) |")
@@ -190,9 +206,12 @@ def main() -> None:
     speed_fb_cpu = raw[f"theseus_b{th_big}_fwd_bwd_cpu_ms"] / raw[f"ours_b{th_big}_fwd_bwd_cpu_ms"]
     print(f"\nspeed-up vs Theseus at B={th_big}: fwd {speed_fwd:.1f}x, fwd+bwd {speed_fb:.1f}x (wall); "
           f"fwd {speed_fwd_cpu:.1f}x, fwd+bwd {speed_fb_cpu:.1f}x (CPU time)")
-    print(f"speed-up vs Theseus at B=1: fwd {raw['theseus_b1_fwd_ms'] / raw['ours_b1_fwd_ms']:.1f}x, "
-          f"fwd+bwd {raw['theseus_b1_fwd_bwd_ms'] / raw['ours_b1_fwd_bwd_ms']:.1f}x")
-    print(f"batch-1 refinement (inference): {raw['b1_refine_ms']:.1f} ms wall, {raw['b1_refine_cpu_ms']:.1f} ms CPU")
+    if "theseus_b1_fwd_ms" in raw:
+        print(f"speed-up vs Theseus at B=1: fwd {raw['theseus_b1_fwd_ms'] / raw['ours_b1_fwd_ms']:.1f}x, "
+              f"fwd+bwd {raw['theseus_b1_fwd_bwd_ms'] / raw['ours_b1_fwd_bwd_ms']:.1f}x")
+    print(f"batch-1 refinement (inference): fast path {raw['b1_refine_ms']:.2f} ms wall, "
+          f"{raw['b1_refine_cpu_ms']:.2f} ms CPU; torch path {raw['b1_refine_torch_ms']:.1f} ms wall, "
+          f"{raw['b1_refine_torch_cpu_ms']:.1f} ms CPU")
     print(f"agreement (float64, B={diff_batch}): max |solution diff| {sol_diff:.2e} m, "
           f"max relative gradient diff {grad_diff:.2e}")
     result = {
@@ -206,6 +225,7 @@ def main() -> None:
         "agreement_batch": diff_batch,
         "threads": args.threads,
         "quick": args.quick,
+        "openblas_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
         **{k: round(v, 2) for k, v in raw.items()},
     }
     print("RESULT " + json.dumps(result))

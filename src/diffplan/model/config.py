@@ -49,6 +49,10 @@ class PlannerModelConfig:
     refine: bool = False  # M2: refine the selected trajectory by the differentiable LM optimizer (SPEC §7)
     refine_categories: str = "R0"  # REFINE_ABLATIONS
     refine_weight_context: str = "constant"  # REFINE_CONTEXTS
+    # bound on the gradient the unrolled solve sends into a scene's initial trajectory, in units of
+    # the largest gradient L_plan itself could send (see optimizer.from_batch.bound_solver_gradient);
+    # 0 = unbounded
+    refine_grad_bound: float = 1.0
     features: FeatureConfig = field(default_factory=FeatureConfig)
     refine_lm: LMConfig = field(default_factory=LMConfig)
 
@@ -56,6 +60,7 @@ class PlannerModelConfig:
         checks = {
             "dim": self.dim > 0 and self.dim % self.heads == 0,
             "heads": self.heads > 0,
+            "refine_grad_bound": self.refine_grad_bound >= 0,
             "encoder_layers": self.encoder_layers >= 1,
             "decoder_layers": self.decoder_layers >= 1,
             "num_modes": self.num_modes >= 1,

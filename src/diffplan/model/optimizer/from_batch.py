@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor, nn
@@ -130,6 +130,38 @@ def problem_from_batch(batch: PlanningBatch, out: PlannerOutput, trajectory: Ten
     )
 
 
+class _BoundGradient(torch.autograd.Function):
+    """Identity forward; backward scales each scene's gradient down to at most ``max_norm``."""
+
+    @staticmethod
+    def forward(ctx: Any, x: Tensor, max_norm: float) -> Tensor:
+        ctx.max_norm = max_norm
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:
+        norm = grad.flatten(1).norm(dim=1).clamp(min=1e-30)
+        scale = (ctx.max_norm / norm).clamp(max=1.0)
+        return grad * scale.view(-1, *([1] * (grad.dim() - 1))), None
+
+
+def bound_solver_gradient(trajectory: Tensor, bound: float) -> Tensor:
+    """``trajectory`` (B, T, 4) as the solve's input, with the gradient it gets back bounded per scene.
+
+    The unrolled LM's derivative of tau* by its start is locally huge where the damped normal
+    equations are nearly singular (measured: per-scene gradients 1e3-1e5 times the plain loss's on
+    real batches, which wreck the shared encoder even through the global norm clip). L_plan (a
+    SmoothL1 mean over B T 4 values) can send one scene at most 1 / (B sqrt(4 T)); the gradient that
+    comes back through the solve is capped at ``bound`` times that, so the solve still shapes the
+    direction per scene but no scene dominates the batch. ``bound`` 0 leaves it unbounded.
+    """
+    if bound <= 0 or not trajectory.requires_grad:
+        return trajectory
+    b, t, d = trajectory.shape
+    out: Tensor = _BoundGradient.apply(trajectory, bound / (b * math.sqrt(t * d)))
+    return out
+
+
 @dataclass(frozen=True)
 class RefineStats:
     """Refinements so far: forward calls, scenes and scenes that fell back to their initial trajectory."""
@@ -149,6 +181,7 @@ class BatchRefiner(nn.Module):
     def __init__(self, cfg: PlannerModelConfig) -> None:
         super().__init__()
         self.context = cfg.refine_weight_context
+        self.grad_bound = cfg.refine_grad_bound
         self.cost_weights = CostWeightNet(context_dim=cfg.dim if self.context == "ego" else 0,
                                           switches=ABLATION_SWITCHES[cfg.refine_categories], normalize=True)
         self.refiner = TrajectoryRefiner(lm_config=cfg.refine_lm)
@@ -182,7 +215,7 @@ class BatchRefiner(nn.Module):
             targets = select_targets(batch, num_modes, ref_length)
             has_line = (batch.ref_valid & batch.ref_point_valid.any(-1)).any(-1)
             line = torch.where(has_line, targets.line, torch.full_like(targets.line, -1))
-            result = self(batch, out, trajectory, line)
+            result = self(batch, out, bound_solver_gradient(trajectory, self.grad_bound), line)
             return Refinement(trajectory=result.trajectory, cost=optimizer_cost(result))
 
         return hook
