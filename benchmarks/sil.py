@@ -1,6 +1,6 @@
-"""Software-in-the-loop benchmark: world and planner nodes as processes over Cyclone DDS, in real time.
+"""Software-in-the-loop benchmark: world, planner and LLM nodes as processes over Cyclone DDS, in real time.
 
-    python benchmarks/sil.py [--quick] [--planner pdm-closed] [--data DIR ...] [--out DIR]
+    python benchmarks/sil.py [--quick] [--planner pdm-closed] [--data DIR ...] [--out DIR] [--no-fault]
 
 Scenarios: SUMO's default data (generated into a temporary folder unless ``--data`` is given:
 2 simulated minutes of the default network, 1 with ``--quick``), with
@@ -10,10 +10,20 @@ scenarios of 4 s and finishes in under a minute. Scenarios are chosen round robi
 types, in id order (skipping any whose ego box starts inside another agent's), so a run is
 repeatable.
 
+Then the LLM-kill fault run (skipped with ``--no-fault``): the learned planner and the LLM node
+over 8 SUMO scenarios of 8 s (chosen the same way; enough driving for the LLM node to start twice
+on a loaded machine even when the random planner collides early), with an LLM run of
+the ``small`` preset and a tiny planner checkpoint with a semantic branch, both random weights made
+into the temporary folder (so its driving figures mean nothing; it measures the deployment). The
+LLM node runs the ``--schedule`` (default: adaptive) and gets SIGKILL after its second feature; the
+launcher restarts it. ``llm_kill_recovered`` (see ``diffplan.deploy.sil``) says whether the planner
+kept 5 Hz through the outage and took the restarted node's features; the RESULT line adds the
+outage length, the planner rate in it and the fault run's own planner rate and deadline misses.
+
 Prints the per-scenario and summary tables of ``diffplan.deploy.sil`` (success, collision and
-traversal definitions are in its docstring), then exactly one last line ``RESULT {json}``.
-``llm_kill_recovered`` is null: the LLM node does not exist yet (issue #7).
-Outputs (rollouts, logs, the animation) go to ``--out`` or a temporary folder, never the repository.
+traversal definitions are in its docstring) for both runs, then exactly one last line
+``RESULT {json}``. Outputs (rollouts, logs, the animation, the random runs) go to ``--out`` or a
+temporary folder, never the repository.
 """
 
 from __future__ import annotations
@@ -29,8 +39,10 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from rich.console import Console
+
 from diffplan.deploy.config import DeployConfig, ScenarioLibrary
-from diffplan.deploy.sil import SilRun, run_sil
+from diffplan.deploy.sil import LlmSpec, SilReport, SilRun, run_sil
 from diffplan.deploy.world_node import ego_collides
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.report import wide_console
@@ -41,6 +53,8 @@ from diffplan.sim.simulator import SimConfig, SimWorld
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DIFFPLAN_DATA", str(REPO.parent / "shared" / "data")))
 REAL = ("nuscenes-mini", "tafbw")
+FAULT_SCENARIOS = 8  #: enough driving for the LLM node to start twice on a loaded machine, even if episodes end early
+FAULT_SECONDS = 8.0
 
 
 def round_robin(scenarios: Sequence[Scenario], n: int) -> list[Scenario]:
@@ -75,6 +89,40 @@ def sumo_data(given: Sequence[Path], tmp: Path, minutes: float) -> list[Path]:
     return [sumo_gen.generate(sumo_gen.DEFAULT_NETWORK, tmp / "sumo", minutes=minutes, seed=0)]
 
 
+def random_models(folder: Path) -> tuple[Path, Path]:
+    """An LLM run (``small`` preset) and a tiny learned-planner checkpoint with a semantic branch
+    (ungated, so that F_sem changes the plan), random weights, saved the way training saves them."""
+    import dataclasses
+
+    import torch
+
+    from diffplan.features.batch import FeatureConfig
+    from diffplan.model.config import preset
+    from diffplan.model.planner_model import PlannerModel
+    from diffplan.model.semantics.alignment import AlignmentHeads
+    from diffplan.model.semantics.encoder import scene_config
+    from diffplan.model.semantics.llm import llm_preset
+    from diffplan.model.semantics.run import EncoderSpec, build_encoder, save_run
+    from diffplan.training.checkpoint import save_weights
+
+    torch.manual_seed(0)
+    features = FeatureConfig()
+    spec = EncoderSpec(llm=llm_preset("small"), scene=scene_config(features))
+    run = save_run(folder / "llm-run", build_encoder(spec), AlignmentHeads(), spec, {"note": "random weights"})
+    cfg = dataclasses.replace(preset("tiny"), semantic_dim=128, semantic_gate=False, features=features)
+    save_weights(folder / "planner" / "model.safetensors", PlannerModel(cfg).state_dict(), cfg)
+    return run, folder / "planner"
+
+
+def fault_run(data: tuple[str, ...], ids: tuple[str, ...], tmp: Path, out: Path, schedule: str,
+              library: ScenarioLibrary, console: Console) -> SilReport:
+    llm, planner = random_models(tmp / "models")
+    run = SilRun(data=data, scenario_ids=ids, planner=PlannerSpec("learned", str(planner)), out_dir=out,
+                 seconds=FAULT_SECONDS, deploy=DeployConfig(namespace=f"bench_{secrets.token_hex(4)}"), animation=False,
+                 llm=LlmSpec(str(llm), schedule), kill_llm_after=2)
+    return run_sil(run, library=library, console=console)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="3 SUMO scenarios of 4 s (under a minute)")
@@ -82,13 +130,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--data", type=Path, nargs="*", default=[], help="SUMO data (default: generate it)")
     p.add_argument("--no-real", action="store_true", help="SUMO data only")
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--no-fault", action="store_true", help="skip the LLM-kill fault run")
+    p.add_argument("--schedule", default="adaptive", help="the LLM node's schedule in the fault run")
     args = p.parse_args(argv)
     console = wide_console()
     tmp = Path(tempfile.mkdtemp(prefix="diffplan-sil-bench-"))
     out = args.out or tmp / "run"
     t0 = time.perf_counter()
     paths = sumo_data(args.data, tmp, minutes=1.0 if args.quick else 2.0)
-    chosen = round_robin(load_scenarios(paths, progress=False), 3 if args.quick else 10)
+    sumo = load_scenarios(paths, progress=False)
+    chosen = round_robin(sumo, 3 if args.quick else 10)
+    faulted = round_robin(sumo, FAULT_SCENARIOS)
     library = ScenarioLibrary()
     if not args.quick and not args.no_real:
         for name in REAL:
@@ -97,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 chosen += round_robin(real, 2)
                 paths.append(SHARED / name)
     data = tuple(str(x) for x in paths)
-    library.add(data, None, chosen)  # already loaded here: scored without loading again
+    library.add(data, None, chosen + faulted)  # already loaded here: scored without loading again
     seconds = 4.0 if args.quick else 15.0
     cfg = DeployConfig(namespace=f"bench_{secrets.token_hex(4)}")
     run = SilRun(data=data, scenario_ids=tuple(s.id for s in chosen), planner=PlannerSpec(args.planner), out_dir=out,
@@ -105,18 +157,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     console.print(f"SIL benchmark: {len(chosen)} scenarios x {seconds:g} s, planner {args.planner}, "
                   f"{platform.machine()} {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; output {out}")
     report = run_sil(run, library=library, console=console)
+    fault: SilReport | None = None
+    if not args.no_fault:
+        ids = tuple(s.id for s in faulted)
+        console.print(f"LLM-kill fault run: learned planner (random) + LLM node ({args.schedule}), {len(ids)} "
+                      f"scenarios x {FAULT_SECONDS:g} s, SIGKILL after the second feature")
+        fault = fault_run(data, ids, tmp, out.parent / f"{out.name}-llm-fault", args.schedule, library, console)
     s = report.summary
     keys = ("success_rate", "collision_rate", "at_fault_collision_rate", "mean_traversal_s", "planner_hz",
             "deadline_misses", "planner_ticks", "latency_ms_p50", "latency_ms_p90", "latency_ms_p99", "latency_ms_max",
-            "planner_compute_ms_p50", "realtime_factor", "late_world_ticks", "score", "num_scenarios",
-            "llm_kill_recovered")
+            "planner_compute_ms_p50", "realtime_factor", "late_world_ticks", "score", "num_scenarios")
     result = {k: s[k] for k in keys} | {"planner": args.planner, "seconds_per_scenario": seconds,
-                                        "launch_failure": s["launch_failure"],
-                                        "wall_s": round(time.perf_counter() - t0, 1)}
-    console.print(f"llm_kill_recovered: null (the LLM node is absent until issue #7); outputs in {out}")
+                                        "launch_failure": s["launch_failure"], "llm_kill_recovered": None}
+    ok = report.launch.ok
+    if fault is not None:
+        f = fault.summary
+        r = f.get("llm_fault", {})
+        result |= {"llm_kill_recovered": f["llm_kill_recovered"], "llm_outage_s": r.get("outage_s"),
+                   "llm_outage_planner_hz": r.get("outage_planner_hz"), "llm_restarts": f["llm_restarts"],
+                   "llm_updates": f["llm_updates"], "llm_ms_p50": f["llm_ms_p50"], "fault_planner_hz": f["planner_hz"],
+                   "fault_deadline_misses": f["deadline_misses"], "fault_launch_failure": f["launch_failure"]}
+        ok = ok and fault.launch.ok
+        console.print(f"llm_kill_recovered: {f['llm_kill_recovered']} ({json.dumps(r)}); outputs in {fault.out_dir}")
+    result["wall_s"] = round(time.perf_counter() - t0, 1)
+    console.print(f"outputs in {out}")
     sys.stdout.flush()
     print("RESULT " + json.dumps(result))
-    return 0 if report.launch.ok else 1
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

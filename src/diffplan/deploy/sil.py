@@ -379,14 +379,19 @@ def _mean(values: Sequence[float]) -> float | None:
 def _llm_summary(run: SilRun, llm_stats: Sequence[dict[str, Any]], launch: LaunchResult) -> dict[str, Any]:
     if run.llm is None:
         return {"llm_node": "absent (run with an LLM run to start it)", "llm_updates": None, "llm_restarts": None,
-                "llm_ms_p50": None, "llm_skipped_iterations": None}
+                "llm_ms_p50": None, "llm_skipped_iterations": None, "llm_rejected_messages": {}}
     llm_ms = [float(u[4]) for s in llm_stats for u in s.get("updates", [])]
     updates = sum(int(s.get("published", 0)) for s in llm_stats)
     restarts = launch.respawns.get("llm", 0)
     text = (f"{Path(run.llm.run).name}, schedule {run.llm.schedule}: {updates} feature updates from "
             f"{len(llm_stats)} process(es), {restarts} restart(s)")
+    rejected: dict[str, int] = {}
+    for s in llm_stats:
+        for k, v in s.get("rejected", {}).items():
+            rejected[k] = rejected.get(k, 0) + int(v)
     return {"llm_node": text, "llm_updates": updates, "llm_restarts": restarts, "llm_ms_p50": _pct(llm_ms, 50),
-            "llm_skipped_iterations": sum(int(s.get("skipped", 0)) for s in llm_stats)}
+            "llm_skipped_iterations": sum(int(s.get("skipped", 0)) for s in llm_stats),
+            "llm_rejected_messages": rejected}
 
 
 def summarize(episodes: Sequence[EpisodeResult], planner_stats: Sequence[dict[str, Any]], launch: LaunchResult,
