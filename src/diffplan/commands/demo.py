@@ -18,13 +18,11 @@ from typing import Any
 
 from rich.console import Console
 
-from diffplan.errors import DiffplanError
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.report import SHORT, metric_means, score, wide_console
 from diffplan.evaluation.runner import ScenarioResult, evaluate, evaluate_scenario
-from diffplan.evaluation.scenarios import load_scenarios
+from diffplan.evaluation.scenarios import round_robin, validation_scenarios
 from diffplan.metrics import CLS_METRICS
-from diffplan.scenario.datatypes import Scenario
 from diffplan.sim.simulator import SimConfig
 
 #: the embedded default: two seeds of a real network with traffic lights and one synthetic junction;
@@ -50,26 +48,6 @@ def _generate(out: Path, minutes: float, console: Console) -> list[Path]:
             console.print(f"generated {target}")
         paths.append(target)
     return [out]
-
-
-def _val_scenarios(data: list[Path], dataset: Path, limit: int) -> list[Scenario]:
-    from diffplan.features.dataset import open_manifest
-
-    split = open_manifest(dataset, verify=False).split
-    val = {tuple(r.split(":", 1)) for r in split["recordings"].get("val", [])}
-    scenarios = [s for s in load_scenarios(data, progress=False) if (s.metadata.source, s.metadata.recording) in val]
-    if not scenarios:
-        raise DiffplanError("no closed-loop scenario in the validation recordings; give more or longer data")
-    # a spread over scenario types: round-robin over types in a fixed order
-    by_type: dict[str, list[Scenario]] = {}
-    for s in scenarios:
-        by_type.setdefault(s.metadata.scenario_type, []).append(s)
-    picked: list[Scenario] = []
-    while len(picked) < min(limit, len(scenarios)):
-        for t in sorted(by_type):
-            if by_type[t] and len(picked) < limit:
-                picked.append(by_type[t].pop(0))
-    return picked
 
 
 def _table_rows(results: dict[tuple[str, str], list[ScenarioResult]]) -> list[dict[str, Any]]:
@@ -124,7 +102,7 @@ def demo_cmd(args: argparse.Namespace) -> int:
                                                     "warmup_epochs": min(1.0, float(args.epochs))},
           progress=not args.no_progress)
     _stage(console, "4/5 closed-loop evaluation: learned planner vs IDM vs PDM-Closed")
-    scenarios = _val_scenarios(data, out / "dataset", args.max_scenarios)
+    scenarios = round_robin(validation_scenarios(data, out / "dataset"), args.max_scenarios)
     console.print(f"{len(scenarios)} scenarios: " + ", ".join(sorted({s.metadata.scenario_type for s in scenarios})))
     specs = [PlannerSpec("learned", str(run)), PlannerSpec("idm"), PlannerSpec("pdm-closed")]
     results: dict[tuple[str, str], list[ScenarioResult]] = {}

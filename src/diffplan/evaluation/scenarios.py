@@ -30,3 +30,31 @@ def load_scenarios(paths: Sequence[Path], fmt: str | None = None, cfg: Extractio
                             f"{len(missing)} scenario(s) of the split are not in the data")
         out = [s for s in out if s.id in wanted]
     return out
+
+
+def round_robin(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
+    """Up to ``limit`` scenarios spread over types: one of each type in turn, ids in order."""
+    by_type: dict[str, list[Scenario]] = {}
+    for s in sorted(scenarios, key=lambda s: s.id):
+        by_type.setdefault(s.metadata.scenario_type, []).append(s)
+    picked: list[Scenario] = []
+    while len(picked) < min(limit, len(scenarios)):
+        for t in sorted(by_type):
+            if by_type[t] and len(picked) < limit:
+                picked.append(by_type[t].pop(0))
+    return picked
+
+
+def validation_scenarios(data: Sequence[Path], dataset: Path) -> list[Scenario]:
+    """The closed-loop scenarios of a feature cache's validation recordings (its split is by
+    recording, so none of them was seen in training), sorted by id."""
+    from diffplan.errors import DiffplanError
+    from diffplan.features.dataset import open_manifest
+
+    split = open_manifest(dataset, verify=False).split
+    val = {tuple(r.split(":", 1)) for r in split["recordings"].get("val", [])}
+    found = [s for s in load_scenarios(list(data), progress=False) if (s.metadata.source, s.metadata.recording) in val]
+    if not found:
+        raise DiffplanError("no closed-loop scenario (17 s) in the validation recordings "
+                            f"({', '.join(sorted(split['recordings'].get('val', []))) or 'none'}); give more data")
+    return sorted(found, key=lambda s: s.id)

@@ -34,6 +34,7 @@ from tqdm import tqdm
 from diffplan.errors import DataError, DiffplanError
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.runner import ScenarioResult, evaluate_scenario, local_ray
+from diffplan.evaluation.scenarios import round_robin, validation_scenarios
 from diffplan.experiments.cells import FULL, QUICK, TABLES, Cell, DataOptions, LLMOptions, Profile, table_cells
 from diffplan.experiments.store import Entry, ResultStore, digest, result_key, versions
 from diffplan.metrics import CLS_METRICS
@@ -60,33 +61,6 @@ def input_fingerprint(data: Sequence[Path]) -> list[dict[str, Any]]:
     from diffplan.scenario.augmentation import AugmentConfig
 
     return list(dataset_options(list(data), AugmentConfig(), FeatureConfig(), None, 256)["inputs"])
-
-
-def _round_robin(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
-    """Up to ``limit`` scenarios spread over types: one of each type in turn, ids in order."""
-    by_type: dict[str, list[Scenario]] = {}
-    for s in sorted(scenarios, key=lambda s: s.id):
-        by_type.setdefault(s.metadata.scenario_type, []).append(s)
-    picked: list[Scenario] = []
-    while len(picked) < min(limit, len(scenarios)):
-        for t in sorted(by_type):
-            if by_type[t] and len(picked) < limit:
-                picked.append(by_type[t].pop(0))
-    return picked
-
-
-def test_candidates(data: Sequence[Path], dataset: Path) -> list[Scenario]:
-    """The closed-loop scenarios of the dataset's validation recordings (split by recording)."""
-    from diffplan.evaluation.scenarios import load_scenarios
-    from diffplan.features.dataset import open_manifest
-
-    split = open_manifest(dataset, verify=False).split
-    val = {tuple(r.split(":", 1)) for r in split["recordings"].get("val", [])}
-    found = [s for s in load_scenarios(list(data), progress=False) if (s.metadata.source, s.metadata.recording) in val]
-    if not found:
-        raise DiffplanError("no closed-loop scenario (17 s) in the validation recordings "
-                            f"({', '.join(sorted(split['recordings'].get('val', []))) or 'none'}); give more data")
-    return sorted(found, key=lambda s: s.id)
 
 
 # ----------------------------------------------------------------------------- artefacts
@@ -313,7 +287,7 @@ class _Run:
         import json
 
         base = self.dataset(DataOptions(sample_every=self.profile.sample_every))
-        cand = test_candidates(self.data, base)
+        cand = validation_scenarios(self.data, base)  # the test candidates
         by_type: dict[str, int] = {}
         for s in cand:
             by_type[s.metadata.scenario_type] = by_type.get(s.metadata.scenario_type, 0) + 1
@@ -324,7 +298,7 @@ class _Run:
             chosen = self._hard(cand, n)
             how = f"{len(chosen)} of {len(cand)}: the {n} lowest PDM-Closed non-reactive scores per type"
         if self.profile.max_scenarios and len(chosen) > self.profile.max_scenarios:
-            chosen = _round_robin(chosen, self.profile.max_scenarios)
+            chosen = round_robin(chosen, self.profile.max_scenarios)
             how += f"; limited to {len(chosen)} (round-robin over types)"
         ids = sorted(s.id for s in chosen)
         sim = json.loads(json.dumps(asdict(SimConfig(steps=self.profile.sim_steps)), default=str))
