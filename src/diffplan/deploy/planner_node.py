@@ -45,7 +45,7 @@ log = logging.getLogger("diffplan.deploy.planner")
 
 @runtime_checkable
 class SemanticFeatureConsumer(Protocol):
-    """A planner that uses the LLM's semantic feature (the learned planner, once issue #7 lands)."""
+    """A planner that uses the LLM node's semantic feature (``LearnedPlanner.set_semantic_feature``)."""
 
     def set_semantic_feature(self, feature: NDArray[np.float32] | None, age_s: float | None) -> None: ...
 
