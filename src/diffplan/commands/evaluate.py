@@ -6,22 +6,12 @@ import argparse
 from pathlib import Path
 
 from diffplan.errors import DiffplanError
-from diffplan.evaluation.planners import PlannerSpec
+from diffplan.evaluation.planners import PlannerSpec, parse_options
 from diffplan.evaluation.report import print_tables, summary, wide_console, write_summary
 from diffplan.evaluation.runner import evaluate, evaluate_scenario
 from diffplan.evaluation.scenarios import load_scenarios
 from diffplan.evaluation.split import hard_split, read_split, write_split
 from diffplan.sim.simulator import SimConfig
-
-
-def _options(pairs: list[str]) -> tuple[tuple[str, str], ...]:
-    out = []
-    for p in pairs:
-        if "=" not in p:
-            raise DiffplanError(f"--option expects KEY=VALUE, got {p!r}")
-        k, v = p.split("=", 1)
-        out.append((k, v))
-    return tuple(out)
 
 
 def evaluate_cmd(args: argparse.Namespace) -> int:
@@ -34,7 +24,7 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
         scenarios = scenarios[: args.max_scenarios]
     if not scenarios:
         raise DiffplanError("no closed-loop scenarios to evaluate (check --data, --split and --types)")
-    spec = PlannerSpec(args.planner, args.checkpoint, _options(args.option or []))
+    spec = PlannerSpec(args.planner, args.checkpoint, parse_options(args.option or []))
     cfg = SimConfig(mode=args.mode, controller=args.controller)
     results = evaluate(scenarios, spec, cfg, workers=args.workers, ray_address=args.ray_address)
     out: Path = args.output

@@ -8,18 +8,8 @@ from dataclasses import replace
 from pathlib import Path
 
 from diffplan.errors import DiffplanError
-from diffplan.evaluation.planners import PLANNERS, PlannerSpec
+from diffplan.evaluation.planners import PLANNERS, PlannerSpec, parse_options
 from diffplan.evaluation.report import wide_console
-
-
-def _options(pairs: list[str]) -> tuple[tuple[str, str], ...]:
-    out = []
-    for p in pairs:
-        if "=" not in p:
-            raise DiffplanError(f"--option expects KEY=VALUE, got {p!r}")
-        k, v = p.split("=", 1)
-        out.append((k, v))
-    return tuple(out)
 
 
 def sil_cmd(args: argparse.Namespace) -> int:
@@ -37,7 +27,7 @@ def sil_cmd(args: argparse.Namespace) -> int:
         deploy = unique_namespace(deploy)
     out = args.output or Path(f"sil-{time.strftime('%Y%m%d-%H%M%S')}")
     run = SilRun(data=tuple(str(Path(p).resolve()) for p in args.data), scenario_ids=tuple(args.scenario),
-                 planner=PlannerSpec(args.planner, args.checkpoint, _options(args.option or [])), out_dir=out,
+                 planner=PlannerSpec(args.planner, args.checkpoint, parse_options(args.option or [])), out_dir=out,
                  fmt=args.fmt, seconds=args.seconds, deploy=deploy, respawn_planner=not args.no_respawn,
                  animate=args.animate,
                  llm=LlmSpec(str(Path(args.llm).resolve()), args.schedule or "adaptive", respawn=not args.no_respawn)

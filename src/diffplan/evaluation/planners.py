@@ -68,3 +68,14 @@ def build_planner(spec: PlannerSpec, scenario: Scenario) -> Planner:
     if spec.name not in PLANNERS:
         raise DiffplanError(f"unknown planner {spec.name!r}; known: {', '.join(PLANNERS)}")
     return PLANNERS[spec.name](spec, scenario)
+
+
+def parse_options(pairs: list[str]) -> tuple[tuple[str, str], ...]:
+    """``--option KEY=VALUE`` arguments as PlannerSpec options."""
+    out = []
+    for p in pairs:
+        if "=" not in p:
+            raise DiffplanError(f"--option expects KEY=VALUE, got {p!r}")
+        k, v = p.split("=", 1)
+        out.append((k, v))
+    return tuple(out)
