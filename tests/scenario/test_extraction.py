@@ -112,3 +112,19 @@ def test_cut_window_shape_and_ids() -> None:
     assert scn.num_steps == 171 and scn.current_step == 20 and scn.ego_id == "a0"
     assert scn.id == "rec_1-a0-00000"
     assert scn.tracks.types[0] == AgentType.VEHICLE
+
+
+def test_a_window_whose_expert_leaves_the_mapped_road_is_no_scenario() -> None:
+    # drivable y in [-1.75, 5.25]; a 2 m wide car at y = -1.0 has its corners 0.25 m outside (within
+    # nuPlan's 0.3 m), at y = -1.5 0.75 m outside: the map lacks the road it drives on
+    assert cut_window(log(tracks_from([(10 * t, np.full(T, -1.0))])), "a0", 0) is not None
+    assert cut_window(log(tracks_from([(10 * t, np.full(T, -1.5))])), "a0", 0) is None
+    # drifting off the road 5 s into the simulated horizon is as bad
+    y = np.where(t < 7.0, 0.0, -3.0)
+    assert cut_window(log(tracks_from([(10 * t, y)])), "a0", 0) is None
+    # only the simulated horizon counts: off the road in the 2 s history only is fine
+    y = np.where(t < 1.5, -3.0, 0.0)
+    assert cut_window(log(tracks_from([(10 * t, y)])), "a0", 0) is not None
+    # the check can be switched off
+    off = ExtractionConfig(max_off_map_m=None)
+    assert cut_window(log(tracks_from([(10 * t, np.full(T, -1.5))])), "a0", 0, off) is not None

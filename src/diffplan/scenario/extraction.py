@@ -44,6 +44,9 @@ class ExtractionConfig:
     max_step_jump_m: float = 5.0  # plausibility: a jump per 0.1 s step larger than this is a teleport
     max_accel_mps2: float = 8.0  # plausibility: speed change over 0.5 s, beyond any car's brakes
     max_heading_step_rad: float = 1.0  # plausibility: heading turn in one step (a flipped box)
+    # map coverage: the logged ego's box may leave the mapped drivable area by at most this much
+    # over the simulated horizon (nuPlan's drivable-area threshold; None = no check)
+    max_off_map_m: float | None = 0.3
 
     @property
     def window_steps(self) -> int:
@@ -90,14 +93,42 @@ def ego_windows(log: Scenario, cfg: ExtractionConfig = ExtractionConfig()) -> li
     return out
 
 
+def off_map_m(scn: Scenario, row: int, start: int) -> float:
+    """The largest distance (m) of a corner of track ``row``'s box to the drivable area, from
+    ``start`` on (inf without any drivable surface)."""
+    import shapely
+
+    tr = scn.tracks
+    v = tr.valid[row, start:]
+    if not v.any():
+        return 0.0
+    x, y, h = tr.x[row, start:][v], tr.y[row, start:][v], tr.heading[row, start:][v]
+    half_l, half_w = tr.length[row, start:][v] / 2, tr.width[row, start:][v] / 2
+    c, s = np.cos(h), np.sin(h)
+    corners = np.stack([np.stack([x + c * dl - s * dw, y + s * dl + c * dw], -1)
+                        for dl in (half_l, -half_l) for dw in (half_w, -half_w)], 1)
+    area = scn.map.drivable_area
+    if area.is_empty:
+        return float("inf")
+    return float(shapely.distance(area, shapely.points(corners.reshape(-1, 2))).max())
+
+
 def cut_window(log: Scenario, ego_id: str, start: int, cfg: ExtractionConfig = ExtractionConfig()) -> Scenario | None:
-    """One closed-loop scenario, or None when the ego's path cannot be matched to the map."""
+    """One closed-loop scenario, or None when the ego's path cannot be matched to the map or the
+    map does not cover it.
+
+    Map coverage: a window in which the logged ego leaves the mapped drivable area by more than
+    ``max_off_map_m`` is no closed-loop scenario, since the map lacks the road the expert drives
+    on and every planner, the expert included, would fail drivable-area compliance for it (on
+    TAF-BW K733 a turning lane is missing from the Lanelet2 map; nuPlan's logs are all mapped)."""
     stop = start + cfg.window_steps
     window = log.slice_time(start, stop, current_step=cfg.history_steps)
     tr = window.tracks
     keep = np.flatnonzero(tr.valid.any(axis=1))
     window = replace(window, tracks=tr.select(keep))
     row = window.tracks.index[ego_id]
+    if cfg.max_off_map_m is not None and off_map_m(window, row, cfg.history_steps) > cfg.max_off_map_m:
+        return None
     xy = np.stack([window.tracks.x[row], window.tracks.y[row]], axis=-1)
     route = route_from_path(window.map, xy, window.tracks.heading[row])
     if not route:
