@@ -40,7 +40,7 @@ from diffplan.planning.pdm.scorer import (
 )
 from diffplan.scenario.datatypes import AgentTracks, AgentType, LightState, Metadata, Scenario
 from diffplan.sim.datatypes import EgoStates, VehicleParameters
-from diffplan.sim.simulator import RunResult, SimConfig, SimWorld, ego_to_states, run_scenario
+from diffplan.sim.simulator import RunResult, SimConfig, SimWorld, ego_to_states, logged_vehicle, run_scenario
 from tests.scenes import constant_velocity_tracks, road_scenario, straight_lanes
 
 DT = 0.1
@@ -91,7 +91,8 @@ def scoring_map(route: tuple[str, ...] = (*ROUTE, "L1_0", "L1_1", "L1_2", "L1_3"
 
 
 def test_fifteen_proposals_have_the_offsets_and_target_speeds() -> None:
-    planner, inp = first_input(road_scenario([(20.0, 0.0, 0.0, 10.0)]))
+    scn = road_scenario([(20.0, 0.0, 0.0, 10.0)])
+    planner, inp = first_input(scn)
     traj = planner.compute_trajectory(inp).validate()
     step = planner.last_step
     assert step is not None and not step.emergency_brake
@@ -102,7 +103,8 @@ def test_fifteen_proposals_have_the_offsets_and_target_speeds() -> None:
     offsets = np.broadcast_to(np.repeat([0.0, -1.0, 1.0], 5)[:, None], (15, 41))
     np.testing.assert_allclose(p.poses[:, :, 1], offsets, atol=1e-9)  # paths at 0 and -1 / +1 m (right / left)
     np.testing.assert_allclose(p.poses[:, :, 2], 0.0, atol=1e-9)
-    rear_x = 20.0 + 2.0 * 10.0 - VEH.rear_axle_to_center  # road_scenario starts 2 s into its log
+    # road_scenario starts 2 s into its log; the ego is simulated with its logged box
+    rear_x = 20.0 + 2.0 * 10.0 - logged_vehicle(scn).rear_axle_to_center
     np.testing.assert_allclose(p.progress[:, 0], rear_x)  # the paths start at the start of L0_0 (x = 0)
     # free road: the slower targets decelerate from 10 m/s, the faster accelerate (never past a_max)
     assert (p.velocity[:3, -1] < 10.0).all() and (p.velocity[3:5, -1] > 10.0).all()

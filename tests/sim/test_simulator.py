@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from diffplan.planning.idm_planner import IDMPlanner
 from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
@@ -92,3 +93,27 @@ def test_idm_planner_follows_a_slower_lead_without_collision() -> None:
     assert r.failure == ""
     assert gap.min() > 1.0
     assert abs(r.log.ego.vx[-1] - 5.0) < 1.0
+
+
+def test_the_ego_is_simulated_with_its_logged_box() -> None:
+    from dataclasses import replace
+
+    from diffplan.geometry import box_corners
+    from diffplan.sim.datatypes import VehicleParameters
+
+    scn = road_scenario([(0, 0, 0, 10.0), (60, 3.5, 0, 10.0)])
+    tr = scn.tracks
+    length, width = np.array(tr.length, copy=True), np.array(tr.width, copy=True)
+    length[0], width[0] = 4.0, 1.8  # a small car, not nuPlan's 5.18 x 2.30 m Pacifica
+    scn = replace(scn, tracks=replace(tr, length=length, width=width))
+    run = run_scenario(scn, LogReplayPlanner(scn))
+    v = run.log.vehicle
+    assert (v.length, v.width) == pytest.approx((4.0, 1.8))
+    assert v.wheelbase == pytest.approx(VehicleParameters().wheelbase * 4.0 / VehicleParameters().length)
+    # at the start the simulated box is the logged box
+    c = scn.current_step
+    logged = box_corners(tr.x[0, c], tr.y[0, c], tr.heading[0, c], np.float64(4.0), np.float64(1.8))
+    np.testing.assert_allclose(np.sort(run.log.ego.corners(v)[0], axis=0), np.sort(logged, axis=0), atol=1e-6)
+    # "config" keeps the configured vehicle
+    fixed = run_scenario(scn, LogReplayPlanner(scn), SimConfig(ego_size="config"))
+    assert fixed.log.vehicle == VehicleParameters()

@@ -33,7 +33,7 @@ import tempfile
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +48,7 @@ from diffplan.geometry import box_corners, dedupe_polyline, interpolate_pose
 from diffplan.planning.interface import MIN_TRAJECTORY_STEPS, Trajectory
 from diffplan.scenario.datatypes import DT, FUTURE_STEPS, AgentTracks, Scenario
 from diffplan.sim.controller import BicycleState
-from diffplan.sim.datatypes import EgoStates, SimulationLog
+from diffplan.sim.datatypes import EgoStates, SimulationLog, VehicleParameters
 from diffplan.sim.simulator import SimConfig, SimState, SimWorld, concat_tracks, ego_to_states, history_input
 
 log = logging.getLogger("diffplan.deploy.world")
@@ -285,7 +285,7 @@ class WorldNode:
         self.trajectories.rejected, self.status.rejected = Counter(), Counter()
         sim_log = SimulationLog(scenario=scenario, timestamps=np.arange(len(states), dtype=np.float64) * DT,
                                 ego=ego_to_states([s.ego for s in states]), agents=concat_tracks(observations),
-                                vehicle=sim_cfg.vehicle, mode=sim_cfg.mode, planner="sil")
+                                vehicle=world.cfg.vehicle, mode=sim_cfg.mode, planner="sil")
         log.info("episode %d %s: %s after %d steps (%.1f s wall)%s", episode, scenario.id, stats.end, stats.steps,
                  stats.wall_s, f": {stats.detail}" if stats.detail else "")
         return EpisodeOutcome(stats, sim_log)
@@ -303,7 +303,8 @@ def save_rollout(sim_log: SimulationLog, path: Path) -> Path:
     """The simulated ego and agents of a run as one ``.npz`` (no pickles), written atomically."""
     arrays: dict[str, Any] = {"timestamps": sim_log.timestamps,
                               "header": np.array(json.dumps({"scenario_id": sim_log.scenario.id,
-                                                             "mode": sim_log.mode, "planner": sim_log.planner}))}
+                                                             "mode": sim_log.mode, "planner": sim_log.planner,
+                                                             "vehicle": asdict(sim_log.vehicle)}))}
     for f in ("x", "y", "heading", "vx", "vy", "ax", "ay", "yaw_rate", "steering_angle"):
         arrays[f"ego_{f}"] = getattr(sim_log.ego, f)
     for f in ("ids", "types", "x", "y", "heading", "vx", "vy", "length", "width", "valid"):
@@ -329,8 +330,12 @@ def load_rollout(path: Path, scenario: Scenario) -> SimulationLog:
         raise DataError(path, "rollout", path.name, f"not a readable rollout archive ({exc})") from None
     if header["scenario_id"] != scenario.id:
         raise DataError(path, "scenario_id", header["scenario_id"], f"rollout is not of scenario {scenario.id}")
+    try:
+        vehicle = VehicleParameters(**header["vehicle"]) if "vehicle" in header else SimConfig().vehicle
+    except (TypeError, ValueError) as exc:
+        raise DataError(path, "vehicle", header.get("vehicle"), f"not vehicle parameters ({exc})") from None
     return SimulationLog(scenario=scenario, timestamps=d["timestamps"], ego=ego, agents=agents,
-                         vehicle=SimConfig().vehicle, mode=header["mode"], planner=header["planner"])
+                         vehicle=vehicle, mode=header["mode"], planner=header["planner"])
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -32,6 +32,15 @@ class VehicleParameters:
     def length(self) -> float:
         return self.front_length + self.rear_length
 
+    @staticmethod
+    def scaled_to(length: float, width: float) -> VehicleParameters:
+        """A vehicle of the given box with the Pacifica's proportions (overhangs and wheelbase as
+        fractions of the length): how an ego that is not nuPlan's car is simulated."""
+        base = VehicleParameters()
+        k = length / base.length
+        return VehicleParameters(width=width, front_length=base.front_length * k, rear_length=base.rear_length * k,
+                                 wheelbase=base.wheelbase * k, max_steering_angle=base.max_steering_angle)
+
     @property
     def rear_axle_to_center(self) -> float:
         """Distance from the rear axle forward to the box centre."""

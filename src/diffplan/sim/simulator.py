@@ -9,7 +9,7 @@ the ``SimulationLog`` every metric reads.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -31,6 +31,9 @@ class SimConfig:
     history_steps: int = HISTORY_STEPS
     controller: Controller = "lqr"  # "perfect": the ego follows the plan exactly (log playback)
     vehicle: VehicleParameters = field(default_factory=VehicleParameters)
+    # "log": the ego is simulated with the logged ego's own box (``vehicle`` scaled to it; on
+    # nuPlan's logs that is the Pacifica anyway); "config": with ``vehicle`` as given
+    ego_size: Literal["log", "config"] = "log"
     lqr: LQRConfig = field(default_factory=LQRConfig)
     bicycle: BicycleConfig = field(default_factory=BicycleConfig)
     reactive: ReactiveConfig = field(default_factory=ReactiveConfig)
@@ -62,11 +65,24 @@ def ego_to_states(ego: list[BicycleState]) -> EgoStates:
                      ay=zeros, yaw_rate=cat["yaw_rate"], steering_angle=cat["steering"])
 
 
+def logged_vehicle(scenario: Scenario) -> VehicleParameters:
+    """The ego's simulated vehicle: its logged box at the current step (the nearest valid step)."""
+    tr, row, c = scenario.tracks, scenario.ego_index, scenario.current_step
+    valid = np.flatnonzero(tr.valid[row])
+    k = int(valid[np.argmin(np.abs(valid - c))]) if len(valid) else c
+    length, width = float(tr.length[row, k]), float(tr.width[row, k])
+    if not (np.isfinite(length) and np.isfinite(width) and length > 0 and width > 0):
+        return VehicleParameters()
+    return VehicleParameters.scaled_to(length, width)
+
+
 class SimWorld:
     def __init__(self, scenario: Scenario, cfg: SimConfig = SimConfig()) -> None:
         if scenario.ego_id is None:
             raise ValueError(f"scenario {scenario.id} has no ego")
         self.scenario = scenario
+        if cfg.ego_size == "log":
+            cfg = replace(cfg, vehicle=logged_vehicle(scenario))
         self.cfg = cfg
         self.steps = min(cfg.steps, scenario.num_steps - 1 - scenario.current_step)
         self.reactive = ReactiveWorld(scenario, cfg.reactive) if cfg.mode == "reactive" else None
@@ -202,7 +218,7 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
         observations.append(world.observe(states[-1]))
     log = SimulationLog(scenario=scenario, timestamps=np.arange(len(states), dtype=np.float64) * DT,
                         ego=ego_to_states([s.ego for s in states]), agents=concat_tracks(observations),
-                        vehicle=cfg.vehicle, mode=cfg.mode, planner=planner.name)
+                        vehicle=world.cfg.vehicle, mode=cfg.mode, planner=planner.name)
     return RunResult(log=log, planner_ms=np.asarray(times), failure=failure)
 
 
