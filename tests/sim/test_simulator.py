@@ -117,3 +117,19 @@ def test_the_ego_is_simulated_with_its_logged_box() -> None:
     # "config" keeps the configured vehicle
     fixed = run_scenario(scn, LogReplayPlanner(scn), SimConfig(ego_size="config"))
     assert fixed.log.vehicle == VehicleParameters()
+
+
+def test_log_replay_replays_the_logged_box_of_the_simulated_vehicle() -> None:
+    from dataclasses import replace
+
+    scn = road_scenario([(0, 0, 0, 10.0), (60, 3.5, 0, 10.0)])
+    tr = scn.tracks
+    length = np.array(tr.length, copy=True)
+    length[0] = 4.0
+    scn = replace(scn, tracks=replace(tr, length=length))
+    run = run_scenario(scn, LogReplayPlanner(scn))
+    # the box centre of the replayed ego stays on the logged centre (a Pacifica-based replay of a
+    # 4 m car is off by 2 cm here)
+    centre = run.log.ego.center(run.log.vehicle)
+    logged_x = tr.x[0, scn.current_step:scn.current_step + len(centre)]
+    assert np.abs(centre[:, 0] - logged_x).max() < 1e-6

@@ -14,11 +14,13 @@ class LogReplayPlanner(Planner):
     name = "log-replay"
 
     def __init__(self, scenario: Scenario, vehicle: VehicleParameters = VehicleParameters()) -> None:
+        self._scenario = scenario
         self._expert = EgoStates.from_track(scenario.tracks, scenario.ego_index, vehicle)
         self._c = scenario.current_step
 
     def initialize(self, init: PlannerInitialization) -> None:
-        pass
+        # the logged box centres as rear-axle poses of the vehicle the simulator drives
+        self._expert = EgoStates.from_track(self._scenario.tracks, self._scenario.ego_index, init.vehicle)
 
     def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
         e = self._expert
