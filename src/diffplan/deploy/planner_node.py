@@ -37,7 +37,8 @@ from diffplan.deploy import messages as msg
 from diffplan.deploy.config import DeployConfig, ScenarioLibrary
 from diffplan.deploy.dds import LATCHED_QOS, Bus, Inbox
 from diffplan.deploy.world_node import write_json
-from diffplan.evaluation.planners import PlannerSpec, build_planner
+from diffplan.errors import DiffplanError
+from diffplan.evaluation.planners import PlannerSpec, build_planner, parse_options
 from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput
 
 log = logging.getLogger("diffplan.deploy.planner")
@@ -287,14 +288,11 @@ class PlannerNode:
         self.stats.rejected = total
 
 
-def _options(pairs: Sequence[str]) -> tuple[tuple[str, str], ...]:
-    out = []
-    for p in pairs:
-        if "=" not in p:
-            raise SystemExit(f"--option expects KEY=VALUE, got {p!r}")
-        k, v = p.split("=", 1)
-        out.append((k, v))
-    return tuple(out)
+def _node_options(pairs: list[str]) -> tuple[tuple[str, str], ...]:
+    try:
+        return parse_options(pairs)
+    except DiffplanError as exc:  # a bad command line ends the node process with the reason
+        raise SystemExit(str(exc)) from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -311,7 +309,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     stopped: list[int] = []
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda s, _f: stopped.append(s))
-    node = PlannerNode(Bus(cfg), PlannerSpec(args.planner, args.checkpoint, _options(args.option)),
+    node = PlannerNode(Bus(cfg), PlannerSpec(args.planner, args.checkpoint, _node_options(args.option)),
                        stop=lambda: bool(stopped))
     stats_path = Path(args.stats.replace("{pid}", str(os.getpid()))) if args.stats else None
     node.run(on_stats=(lambda s: write_json(stats_path, s.as_dict())) if stats_path is not None else None)
