@@ -9,6 +9,10 @@ from pathlib import Path
 
 from diffplan.errors import DiffplanError
 
+#: the planners ``evaluate`` and ``sil`` build by name (``diffplan.evaluation.planners.PLANNERS``;
+#: a test keeps the two in step, so a misspelt name fails before any data is loaded)
+PLANNER_NAMES = ("log-replay", "idm", "pdm-closed", "learned", "remote")
+
 
 def _data_parser(sub: argparse._SubParsersAction) -> None:
     data = sub.add_parser("data", help="inspect, render and generate driving data")
@@ -39,7 +43,7 @@ def _data_parser(sub: argparse._SubParsersAction) -> None:
 
 def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="closed-loop evaluation with nuPlan's metrics and score")
-    p.add_argument("--planner", required=True, help="log-replay, idm, pdm-closed, learned, remote")
+    p.add_argument("--planner", required=True, choices=PLANNER_NAMES)
     p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset roots, recordings or files")
     p.add_argument("--mode", choices=("nonreactive", "reactive"), default="nonreactive")
     p.add_argument("--split", type=Path, help="a split file (e.g. from `diffplan split hard`)")
@@ -104,7 +108,7 @@ def _sil_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sil", help="software in the loop: world and planner nodes as processes over Cyclone DDS")
     p.add_argument("--data", nargs="+", required=True, help="dataset roots, recordings or scenario archives")
     p.add_argument("--scenario", nargs="+", required=True, help="scenario ids (see `diffplan data inspect`)")
-    p.add_argument("--planner", default="pdm-closed", help="log-replay, idm, pdm-closed, learned, remote")
+    p.add_argument("--planner", default="pdm-closed", choices=PLANNER_NAMES)
     p.add_argument("--checkpoint", default=None, help="run directory or checkpoint of a learned planner")
     p.add_argument("--option", action="append", help="planner option KEY=VALUE (repeatable)")
     p.add_argument("--seconds", type=float, default=15.0, help="simulated seconds per scenario (real time)")

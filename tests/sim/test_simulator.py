@@ -133,3 +133,54 @@ def test_log_replay_replays_the_logged_box_of_the_simulated_vehicle() -> None:
     centre = run.log.ego.center(run.log.vehicle)
     logged_x = tr.x[0, scn.current_step:scn.current_step + len(centre)]
     assert np.abs(centre[:, 0] - logged_x).max() < 1e-6
+
+
+def _creep_then_pull_away(seed: int = 0):
+    """A drone-style log: the ego creeps at 0.1 m/s for 8 s with +-0.03 rad of heading noise (a
+    tracked box at a standstill), then pulls away straight at 2 m/s^2."""
+    from dataclasses import replace
+
+    scn = road_scenario([(0, 0, 0, 0.0), (60, 3.5, 0, 10.0)])
+    tr = scn.tracks
+    t = np.arange(tr.num_steps) * 0.1
+    t_go = 10.0  # the current step is at 2 s: 8 s of creeping in the run
+    speed = np.where(t < t_go, 0.1, 0.1 + 2.0 * (t - t_go))
+    x, vx, heading = (np.array(a, dtype=np.float64, copy=True) for a in (tr.x, tr.vx, tr.heading))
+    x[0] = np.concatenate([[0.0], np.cumsum(speed[:-1] * 0.1)])
+    vx[0] = speed
+    noise = np.random.default_rng(seed).uniform(-0.03, 0.03, tr.num_steps)
+    heading[0] = np.where(t < t_go, noise, 0.0)
+    return replace(scn, tracks=replace(tr, x=x, vx=vx, heading=heading))
+
+
+def test_a_logged_standstill_does_not_start_the_ego_at_full_lock() -> None:
+    from diffplan.sim.datatypes import EgoStates, VehicleParameters
+
+    scn = _creep_then_pull_away()
+    e = EgoStates.from_track(scn.tracks, 0, VehicleParameters())
+    c = scn.current_step
+    # the heading noise is no curvature: a creeping car's wheels are straight
+    assert np.abs(e.steering_angle[c:c + 70]).max() == 0.0
+    # while a steady circle of radius 20 m gives the bicycle's angle arctan(L / R)
+    steps = 100
+    th = np.arange(steps) * 0.1 * 5.0 / 20.0
+    from diffplan.scenario.datatypes import AgentTracks
+
+    circle = AgentTracks(ids=np.array(["a"]), types=np.zeros(1, np.int8), x=20 * np.sin(th)[None],
+                         y=(20 - 20 * np.cos(th))[None], heading=th[None], vx=(5 * np.cos(th))[None],
+                         vy=(5 * np.sin(th))[None], length=np.full((1, steps), 4.5),
+                         width=np.full((1, steps), 2.0), valid=np.ones((1, steps), bool))
+    v = VehicleParameters()
+    steer = EgoStates.from_track(circle, 0, v).steering_angle
+    np.testing.assert_allclose(steer[10:-10], np.arctan(v.wheelbase / 20.0), rtol=2e-2)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_log_replay_through_the_lqr_stays_on_a_noisy_creeping_log(seed: int) -> None:
+    # Before the fixes the tracker started at full lock (yaw-rate noise / lateral axle speed) and
+    # only followed the log's curvature from its own pose: the car turned round when it pulled away.
+    scn = _creep_then_pull_away(seed)
+    run = run_scenario(scn, LogReplayPlanner(scn))
+    expert = run.log.expert()
+    assert np.abs(run.log.ego.y - expert.y).max() < 0.3
+    assert np.abs(run.log.ego.heading).max() < 0.1

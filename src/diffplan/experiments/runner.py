@@ -39,7 +39,7 @@ from diffplan.experiments.cells import FULL, QUICK, TABLES, Cell, DataOptions, L
 from diffplan.experiments.store import Entry, ResultStore, digest, result_key, versions
 from diffplan.metrics import CLS_METRICS
 from diffplan.scenario.datatypes import Scenario
-from diffplan.sim.simulator import SimConfig
+from diffplan.sim.simulator import PROTOCOL_VERSION, SimConfig
 
 Log = Callable[[str], None]
 
@@ -302,7 +302,7 @@ class _Run:
             how += f"; limited to {len(chosen)} (round-robin over types)"
         ids = sorted(s.id for s in chosen)
         sim = json.loads(json.dumps(asdict(SimConfig(steps=self.profile.sim_steps)), default=str))
-        spec = {"inputs": self.inputs, "scenario_ids": ids, "sim": sim | {"mode": None}}
+        spec = {"inputs": self.inputs, "scenario_ids": ids, "sim": sim | {"mode": None}, "protocol": PROTOCOL_VERSION}
         path = self.out / "benchmark" / "test_split.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({"rule": how, "candidates": len(cand), "per_type_candidates": by_type,

@@ -1,5 +1,9 @@
 """Log replay: the expert. Returns the logged ego future; with the LQR controller this is
-nuPlan's ``LogFuturePlanner``, with the perfect controller it is log playback."""
+nuPlan's ``LogFuturePlanner``, with the perfect controller it is log playback.
+
+As in nuPlan, the plan starts at the logged state of now, not at the simulated one: the tracker
+measures its lateral and heading error against the log and steers back to it, instead of
+following the log's curvature from wherever its own tracking error has taken the car."""
 
 from __future__ import annotations
 
@@ -36,4 +40,6 @@ class LogReplayPlanner(Planner):
                                   np.full((len(k), 1), last[2])], axis=1)
             poses = np.concatenate([poses, ext]) if len(poses) else ext
             speeds = np.concatenate([speeds, np.full(len(ext), v)])
-        return Trajectory(poses=poses, speeds=speeds)
+        now = min(self._c + inp.iteration, len(e) - 1)
+        start = np.array([e.x[now], e.y[now], e.heading[now]])
+        return Trajectory(poses=poses, speeds=speeds, start_pose=start if np.isfinite(start).all() else None)

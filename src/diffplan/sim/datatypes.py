@@ -11,6 +11,11 @@ from numpy.typing import NDArray
 from diffplan.geometry import box_corners
 from diffplan.scenario.datatypes import AgentTracks, Scenario
 
+#: half-width (steps) of the window over which a logged track's path curvature is measured
+STEERING_WINDOW = 5
+#: m of travel the window must span for a curvature; below it the steering angle is taken as 0
+STEERING_MIN_ARC = 1.0
+
 Mode = Literal["nonreactive", "reactive"]
 
 
@@ -112,10 +117,7 @@ class EgoStates:
         ayw = np.gradient(vy_w, dt) if len(h) > 1 else np.zeros_like(h)
         ax = c * axw + s * ayw
         ay = -s * axw + c * ayw
-        speed = np.maximum(np.hypot(vx, vy), 1e-3)
-        steering = np.arctan(vehicle.wheelbase * yaw_rate / speed)
-        steering = np.where(speed < 0.2, 0.0, np.clip(steering, -vehicle.max_steering_angle,
-                                                       vehicle.max_steering_angle))
+        steering = _logged_steering(x, y, h, vx, tracks.valid[row], vehicle)
         return EgoStates(x=x, y=y, heading=h.astype(np.float64), vx=vx, vy=vy, ax=ax, ay=ay,
                          yaw_rate=yaw_rate, steering_angle=steering)
 
@@ -148,3 +150,34 @@ class SimulationLog:
         s0 = self.scenario.current_step
         tracks = self.scenario.tracks.slice_time(s0, s0 + self.num_steps)
         return EgoStates.from_track(tracks, self.scenario.ego_index, self.vehicle)
+
+
+def _logged_steering(x: NDArray[np.float64], y: NDArray[np.float64], heading: NDArray[np.float64],
+                     vx: NDArray[np.float64], valid: NDArray[np.bool_], vehicle: VehicleParameters) -> NDArray[np.float64]:
+    """Tire steering angles (T,) of a logged rear-axle path: arctan(wheelbase * curvature), the
+    curvature being the heading change over the arc length within +-STEERING_WINDOW steps.
+
+    A log holds no steering angle. Dividing the yaw rate by the speed step by step amplifies the
+    heading noise of a creeping vehicle into a full-lock angle, and a tracker started at full lock
+    at walking speed cannot unwind it before the car pulls away (it turned round). Measured over a
+    window and at least STEERING_MIN_ARC of travel, the curvature is the path's own; a window that
+    spans less travel (a stopped or creeping car) or an unobserved step gives 0.
+    """
+    n = len(x)
+    if n < 2:
+        return np.zeros(n)
+    ok = valid & np.isfinite(x) & np.isfinite(y) & np.isfinite(heading)
+    step = np.where(ok[1:] & ok[:-1], np.hypot(np.diff(x), np.diff(y)), 0.0)
+    arc = np.concatenate([[0.0], np.cumsum(np.where(np.isfinite(step), step, 0.0))])
+    lo = np.maximum(np.arange(n) - STEERING_WINDOW, 0)
+    hi = np.minimum(np.arange(n) + STEERING_WINDOW, n - 1)
+    ds = arc[hi] - arc[lo]
+    # the window must be observed throughout: count the unobserved steps inside it
+    gaps = np.concatenate([[0], np.cumsum(~ok)])
+    whole = gaps[hi + 1] - gaps[lo] == 0
+    unwrapped = np.unwrap(np.where(ok, heading, 0.0))
+    dh = unwrapped[hi] - unwrapped[lo]
+    moving = whole & (ds >= STEERING_MIN_ARC)
+    curvature = np.where(moving, dh / np.where(moving, ds, 1.0), 0.0) * np.where(vx < 0, -1.0, 1.0)
+    steering = np.arctan(vehicle.wheelbase * curvature)
+    return np.clip(steering, -vehicle.max_steering_angle, vehicle.max_steering_angle)

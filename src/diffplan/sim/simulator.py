@@ -23,6 +23,12 @@ from diffplan.sim.reactive import ACTIVE, ReactiveConfig, ReactiveState, Reactiv
 
 Controller = Literal["lqr", "perfect"]
 
+#: the closed-loop protocol's revision: bump it when a change to the simulator, its planners'
+#: reference behaviour or the metrics changes scores with no setting changed, so that stored
+#: experiment results computed under the old rules are recomputed (2: logged states start with a
+#: path-curvature steering angle, log replay is tracked against the log)
+PROTOCOL_VERSION = 2
+
 
 @dataclass(frozen=True)
 class SimConfig:
