@@ -153,7 +153,8 @@ class SimulationLog:
 
 
 def _logged_steering(x: NDArray[np.float64], y: NDArray[np.float64], heading: NDArray[np.float64],
-                     vx: NDArray[np.float64], valid: NDArray[np.bool_], vehicle: VehicleParameters) -> NDArray[np.float64]:
+                     vx: NDArray[np.float64], valid: NDArray[np.bool_],
+                     vehicle: VehicleParameters) -> NDArray[np.float64]:
     """Tire steering angles (T,) of a logged rear-axle path: arctan(wheelbase * curvature), the
     curvature being the heading change over the arc length within +-STEERING_WINDOW steps.
 
