@@ -70,7 +70,7 @@ def test_baselines_end_to_end_and_resume(sumo: Path, tmp_path: Path) -> None:
     assert third.computed == 1 and third.reused == 9
     assert any("unreadable" in ln for ln in lines)
     after = json.loads(path.read_text())["payload"]["results"]
-    strip = ("planner_ms_p50", "planner_ms_p99")  # timings differ, outcomes must not
+    strip = ("planner_ms_p50", "planner_ms_p99", "planner_ms_mean")  # timings differ, outcomes must not
     assert [{k: v for k, v in r.items() if k not in strip} for r in after] == [
         {k: v for k, v in r.items() if k not in strip} for r in before]
 

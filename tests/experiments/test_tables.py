@@ -28,6 +28,7 @@ def test_mean_and_sample_std_by_hand() -> None:
 
 def summary(score: float, ms: float = 10.0) -> dict[str, Any]:
     return {"score": score, "num_scenarios": 4, "num_planner_failures": 0, "step_ms_p50": ms, "step_ms_p99": ms,
+            "step_ms_mean": ms,
             "metrics": {m: score + 10 for m, _ in COLUMNS}}
 
 

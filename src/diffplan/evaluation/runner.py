@@ -44,6 +44,7 @@ class ScenarioResult:
     planner_ms_p50: float = float("nan")
     planner_ms_p99: float = float("nan")
     steps: int = 0
+    planner_ms_mean: float = float("nan")
 
 
 def evaluate_scenario(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> tuple[ScenarioResult, RunResult]:
@@ -56,14 +57,15 @@ def evaluate_scenario(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> 
     ms = run.planner_ms
     p50 = float(np.percentile(ms, 50)) if len(ms) else float("nan")
     p99 = float(np.percentile(ms, 99)) if len(ms) else float("nan")
+    mean = float(np.mean(ms)) if len(ms) else float("nan")
     meta = scenario.metadata
     if run.failure:
         result = ScenarioResult(scenario.id, meta.scenario_type, meta.source, 0.0, dict.fromkeys(CLS_METRICS),
-                                f"planner: {run.failure}", {"planner": run.failure}, p50, p99, len(ms))
+                                f"planner: {run.failure}", {"planner": run.failure}, p50, p99, len(ms), mean)
         return result, run
     score: ScenarioScore = score_log(run.log)
     result = ScenarioResult(scenario.id, meta.scenario_type, meta.source, float(score.score),
-                            dict(score.metric_scores), score.failure, dict(score.failures), p50, p99, len(ms))
+                            dict(score.metric_scores), score.failure, dict(score.failures), p50, p99, len(ms), mean)
     return result, run
 
 

@@ -27,14 +27,14 @@ def score_vs_runtime(rows: Sequence[RowValues], path: Path, title: str) -> Path:
 
     fig, (ours, paper) = plt.subplots(1, 2, figsize=(11, 4.2))
     for r in rows:
-        x, xe = _mean_err(r.values("step_ms_p50"))
+        x, xe = _mean_err(r.values("step_ms_mean"))
         y, ye = _mean_err(r.values("score"))
         ours.errorbar(x, y, xerr=xe, yerr=ye, fmt="o", capsize=3)
         ours.annotate(r.variant, (x, y), textcoords="offset points", xytext=(5, 4), fontsize=8)
         if r.paper is not None and r.paper[1] is not None:
             paper.plot(r.paper[1], r.paper[0], "s", color="grey")
             paper.annotate(r.variant, (r.paper[1], r.paper[0]), textcoords="offset points", xytext=(5, 4), fontsize=8)
-    ours.set(title="diffplan (this benchmark)", xlabel="runtime per planning step (ms, median)", ylabel="score")
+    ours.set(title="diffplan (this benchmark)", xlabel="runtime per planning step (ms, mean)", ylabel="score")
     paper.set(title="paper (nuPlan Hard20)", xlabel="runtime (ms)", ylabel="score")
     for ax in (ours, paper):
         ax.grid(alpha=0.3)

@@ -210,7 +210,8 @@ def result_dict(r: ScenarioResult) -> dict[str, Any]:
 
 
 def summarize(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """Score (mean CLS x 100), metric means x 100 (planner failures count 0), step time means."""
+    """Score (mean CLS x 100), metric means x 100 (planner failures count 0), step times: the mean
+    over scenarios of their median and p99, and the mean over every planning step of the run."""
     n = len(results)
     failed = [r["failure"].startswith("planner:") for r in results]
     metrics = {}
@@ -220,9 +221,12 @@ def summarize(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
         metrics[m] = 100.0 * float(np.mean(kept)) if kept else None
     p50 = [r["planner_ms_p50"] for r in results if r["planner_ms_p50"] is not None]
     p99 = [r["planner_ms_p99"] for r in results if r["planner_ms_p99"] is not None]
+    timed = [(r["planner_ms_mean"], r["steps"]) for r in results if r.get("planner_ms_mean") is not None and r["steps"]]
+    steps = sum(n for _, n in timed)
     return {"score": 100.0 * float(np.mean([r["score"] for r in results])) if n else None, "num_scenarios": n,
             "num_planner_failures": int(sum(failed)), "metrics": metrics,
-            "step_ms_p50": float(np.mean(p50)) if p50 else None, "step_ms_p99": float(np.mean(p99)) if p99 else None}
+            "step_ms_p50": float(np.mean(p50)) if p50 else None, "step_ms_p99": float(np.mean(p99)) if p99 else None,
+            "step_ms_mean": float(sum(m * n for m, n in timed) / steps) if steps else None}
 
 
 def evaluate_one(scenario: Scenario, spec: PlannerSpec, mode: str, steps: int) -> dict[str, Any]:
@@ -326,8 +330,8 @@ class _Run:
             store.put(key, spec, ["hard-split"], {"results": rows, "summary": summarize(rows)})
             entry = store.get(key)
         assert entry is not None
-        results = [ScenarioResult(**{**r, "metrics": r["metrics"], "planner_ms_p50": float("nan"),
-                                     "planner_ms_p99": float("nan")}) for r in entry.payload["results"]]
+        untimed = dict.fromkeys(("planner_ms_p50", "planner_ms_p99", "planner_ms_mean"), float("nan"))
+        results = [ScenarioResult(**{**r, **untimed}) for r in entry.payload["results"]]
         keep = set(hard_split(results, n))
         return [s for s in cand if s.id in keep]
 

@@ -71,7 +71,8 @@ class RowValues:
         return {"variant": self.variant, "label": self.label, "mode": self.mode, "seeds": list(self.seeds),
                 "score": {"per_seed": self.values("score"), "mean": mean, "std": std},
                 "metrics": {m: self.metric(m) for m, _ in COLUMNS},
-                "step_ms_p50": self.values("step_ms_p50"), "num_scenarios": self.values("num_scenarios"),
+                "step_ms_p50": self.values("step_ms_p50"), "step_ms_mean": self.values("step_ms_mean"),
+                "num_scenarios": self.values("num_scenarios"),
                 "planner_failures": self.values("num_planner_failures"),
                 "train_samples": [m.get("train_samples") if m else None for m in self.models],
                 "paper": {"score": self.paper[0], "runtime_ms": self.paper[1]} if self.paper else None}
@@ -111,8 +112,9 @@ def table_markdown(table: TableDef, rows: Sequence[RowValues]) -> str:
             body = [[r.variant, r.label, fmt(r.values("score")), *(fmt(r.metric(m), 1) for m, _ in COLUMNS),
                      _seeds(r), _paper(r.paper)] for r in mine]
         elif table.columns == "runtime":
-            head = [table.label_header, "Score", "Runtime (ms)", "seeds", "paper Score", "paper Runtime (ms)"]
-            body = [[f"{r.label} (`{r.variant}`)", fmt(r.values("score")), fmt(r.values("step_ms_p50"), 1), _seeds(r),
+            head = [table.label_header, "Score", "Runtime (ms, mean per step)", "seeds", "paper Score",
+                    "paper Runtime (ms)"]
+            body = [[f"{r.label} (`{r.variant}`)", fmt(r.values("score")), fmt(r.values("step_ms_mean"), 1), _seeds(r),
                      _paper(r.paper), _paper(r.paper, runtime=True)] for r in mine]
         else:
             head = [table.label_header, "Score", "train samples", "seeds", "paper Score"]
