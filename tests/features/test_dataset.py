@@ -120,6 +120,29 @@ def test_reuse_when_nothing_changed(cache: Path, data_dir: Path) -> None:
     assert m.num_samples == json.loads((cache / "manifest.json").read_text())["num_samples"]
 
 
+def test_input_content_not_its_modification_time_decides_reuse(data_dir: Path, tmp_path: Path) -> None:
+    import os
+
+    src = tmp_path / "logs"
+    shutil.copytree(data_dir, src)
+    out = tmp_path / "ds"
+    build_dataset([src], out, augment="none", chunk_size=3)
+    files = sorted(p for p in src.rglob("*") if p.is_file())
+    for p in files:  # the same data provisioned anew: other modification times
+        os.utime(p, ns=(p.stat().st_atime_ns, p.stat().st_mtime_ns + 10**12))
+    lines: list[str] = []
+    build_dataset([src], out, augment="none", chunk_size=3, log=lines.append)
+    assert lines and lines[0].startswith("reusing")
+    # one byte of content changed (same size): stale
+    victim = files[0]
+    raw = bytearray(victim.read_bytes())
+    raw[-2] = ord("7") if raw[-2] != ord("7") else ord("8")
+    victim.write_bytes(bytes(raw))
+    lines.clear()
+    build_dataset([src], out, augment="none", chunk_size=3, log=lines.append)
+    assert not lines or not lines[0].startswith("reusing")
+
+
 def test_corrupted_chunk_is_refused_then_rebuilt(cache: Path, data_dir: Path, tmp_path: Path) -> None:
     out = fresh_copy(cache, tmp_path)
     chunk = out / json.loads((out / "manifest.json").read_text())["chunks"][0]["file"]

@@ -55,7 +55,7 @@ class Benchmark:
 
 
 def input_fingerprint(data: Sequence[Path]) -> list[dict[str, Any]]:
-    """Paths, sizes and modification times of every recording's files (as the dataset cache has them)."""
+    """Paths, sizes and sha256 of every recording's files (as the dataset cache has them)."""
     from diffplan.features.batch import FeatureConfig
     from diffplan.features.dataset import dataset_options
     from diffplan.scenario.augmentation import AugmentConfig

@@ -121,12 +121,13 @@ def _sha256(path: Path) -> str:
 
 
 def _fingerprint(recordings: Sequence[tuple[str, Path]]) -> list[dict[str, Any]]:
-    """Size and modification time of each recording's files (a changed input makes the cache stale)."""
+    """Path, size and sha256 of each recording's files: a changed input makes the cache stale; the
+    same data provisioned anew at the same place (new modification times) does not."""
     out = []
     for fmt, rec in recordings:
         files = sorted(p for p in rec.iterdir() if p.is_file()) if rec.is_dir() else [rec]
         out.append({"format": fmt, "path": str(rec.resolve()),
-                    "files": [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files]})
+                    "files": [[p.name, p.stat().st_size, _sha256(p)] for p in files]})
     return out
 
 
