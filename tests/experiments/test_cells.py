@@ -38,7 +38,9 @@ def test_every_table_has_the_papers_rows_in_order() -> None:
                                                    ("Ours", 0), ("Ours", 1), ("Ours", 2)]
     assert {c.planner for c in base if c.seed is None} == {"log-replay", "idm", "pdm-closed"}
     assert all(c.modes == ("nonreactive", "reactive") for c in base)
-    assert all(c.modes == ("reactive",) for n in PAPER_ROWS for c in table_cells(n, 1))
+    # the paper's ablations are CLS-R; the components one is also run non-reactive
+    assert all(c.modes == (("nonreactive", "reactive") if n == "components" else ("reactive",))
+               for n in PAPER_ROWS for c in table_cells(n, 1))
 
 
 def test_the_component_ladder_switches_one_thing_per_step() -> None:
@@ -116,4 +118,4 @@ def test_profiles_and_bad_requests() -> None:
     with pytest.raises(DiffplanError, match="seed"):
         Cell("t", "v", 0, "idm", ("reactive",))
     with pytest.raises(DiffplanError, match="does not run"):
-        table_cells("components", 1)[0].spec("nonreactive")
+        table_cells("residuals", 1)[0].spec("nonreactive")

@@ -43,6 +43,9 @@ def test_components_table_in_paper_layout(tmp_path: Path) -> None:
               for c in cells}
     md = write_table(TABLES["components"], outcomes(cells, scores), tmp_path,
                      {"profile": "full", "seeds": 3, "machine": MACHINE}).read_text()
+    assert md.index("non-reactive (CLS-NR)") < md.index("reactive (CLS-R)")
+    assert "test cpu, 2 cores" in md
+    md = md[md.index("reactive (CLS-R)"):]  # the paper's half
     lines = [ln for ln in md.splitlines() if ln.startswith("| M") and not ln.startswith("| Model")]
     assert [ln.split("|")[1].strip() for ln in lines] == ["M0", "M1", "M2", "M3*", "M3"]
     m0 = [c.strip() for c in lines[0].split("|")[1:-1]]
@@ -52,9 +55,9 @@ def test_components_table_in_paper_layout(tmp_path: Path) -> None:
     assert [h.strip() for h in header.split("|")[1:-1]] == ["Model", "Description", "Score", "Drivable", "Direct.",
                                                            "Comf.", "Prog.", "Coll.", "Lim.", "TTC", "seeds",
                                                            "paper Score"]
-    assert "test cpu, 2 cores" in md
     data = json.loads((tmp_path / "components.json").read_text())
-    assert data["rows"][4]["score"]["per_seed"] == [90.0, 92.0, 94.0] and data["rows"][4]["paper"]["score"] == 78.29
+    m3 = next(r for r in data["rows"] if r["variant"] == "M3" and r["mode"] == "reactive")
+    assert m3["score"]["per_seed"] == [90.0, 92.0, 94.0] and m3["paper"]["score"] == 78.29
 
 
 def test_baselines_have_one_table_per_mode_and_runtime_tables_have_ms(tmp_path: Path) -> None:

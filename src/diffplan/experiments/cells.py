@@ -149,7 +149,8 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
                      _p(74.26, 60.91)),
                  Row("Ours", "our M3", _p(83.63, 78.29)),
              ), label_header="Method"),
-    TableDef("components", "Ablation: components (paper: effects of each component, CLS-R)", R, "metrics", (
+    # the paper reports this ablation in CLS-R; the NR half is ours (each component in both modes)
+    TableDef("components", "Ablation: components (paper: effects of each component, CLS-R)", MODES, "metrics", (
         Row("M0", "IL Planner", _p(r=60.43)),
         Row("M1", "M0 + Data Aug.", _p(r=65.60)),
         Row("M2", "M1 + Diff. Opt.", _p(r=75.19)),
