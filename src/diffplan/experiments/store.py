@@ -37,14 +37,17 @@ def digest(data: Any) -> str:
 
 
 def versions() -> dict[str, str]:
-    """The versions a result depends on: diffplan, torch, numpy, Python, the store itself."""
+    """The versions a result depends on: diffplan, torch, numpy, Python, the store itself and the
+    feature cache's schema (a feature change retrains every planner)."""
     import numpy
     import torch
 
     import diffplan
+    from diffplan.features.dataset import SCHEMA_VERSION
 
     return {"diffplan": diffplan.__version__, "torch": torch.__version__, "numpy": numpy.__version__,
-            "python": ".".join(platform.python_version_tuple()[:2]), "store": str(STORE_VERSION)}
+            "python": ".".join(platform.python_version_tuple()[:2]), "store": str(STORE_VERSION),
+            "features": str(SCHEMA_VERSION)}
 
 
 def result_key(spec: dict[str, Any], benchmark: dict[str, Any], vers: dict[str, str] | None = None) -> str:

@@ -52,7 +52,7 @@ from diffplan.scenario.augmentation import (
 )
 from diffplan.scenario.loaders import find_recordings, get_loader
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  #: 2: the ego steering feature follows the simulator's logged-state rule
 MANIFEST = "manifest.json"
 INDEX = "samples.json"
 CHUNK_DIR = "chunks"

@@ -26,10 +26,9 @@ from diffplan.geometry import wrap_angle
 from diffplan.planning.interface import PlannerInitialization, PlannerInput
 from diffplan.scenario.augmentation import logged_route
 from diffplan.scenario.datatypes import DT, FUTURE_STEPS, HISTORY_STEPS, AgentTracks, LaneMap, LightState, Scenario
-from diffplan.sim.datatypes import EgoStates, VehicleParameters
+from diffplan.sim.datatypes import STEERING_WINDOW, EgoStates, VehicleParameters, logged_steering
 
 _PACIFICA = VehicleParameters()
-MIN_STEERING_SPEED = 0.2  #: m/s: below this the steering angle is set to 0 (PLUTO, nuPlan)
 
 
 def subject_vehicle(length: float, width: float) -> VehicleParameters:
@@ -120,8 +119,9 @@ def log_dynamics(tr: AgentTracks, row: int, k: int, vehicle: VehicleParameters) 
     """(v, a, yaw_rate, steering) of a logged track at step k by central differences (Eq. 2).
 
     v: centre speed; yaw_rate = wrap(theta[k+1] - theta[k-1]) / (2 dt); a: the rear-axle velocity
-    differenced the same way and projected on the heading; steering = arctan(L * yaw_rate / v_rear),
-    0 below 0.2 m/s, clipped to the steering limit (a kinematic bicycle's relation)."""
+    differenced the same way and projected on the heading; steering = arctan(L * path curvature)
+    (``sim.datatypes.logged_steering``: 0 for a stopped or creeping car, whose yaw rate is heading
+    noise), clipped to the steering limit."""
     valid = tr.valid[row]
     d = vehicle.rear_axle_to_center
     yaw_rate = _derivative(tr.heading[row], valid, k, wrap=True)
@@ -132,11 +132,14 @@ def log_dynamics(tr: AgentTracks, row: int, k: int, vehicle: VehicleParameters) 
     if hi != lo:
         dv = (_rear_velocity(tr, row, hi, d) - _rear_velocity(tr, row, lo, d)) / ((hi - lo) * DT)
         accel = float(dv[0] * np.cos(h) + dv[1] * np.sin(h))
-    rear_speed = max(float(np.linalg.norm(_rear_velocity(tr, row, k, d))), 1e-3)
-    steering = 0.0
-    if rear_speed >= MIN_STEERING_SPEED:
-        steering = float(np.clip(np.arctan(vehicle.wheelbase * yaw_rate / rear_speed),
-                                 -vehicle.max_steering_angle, vehicle.max_steering_angle))
+    # the simulator's rule for a logged state (path curvature over +-0.5 s and >= 1 m of travel),
+    # so that a planner sees in training the steering angle closed loop starts it with
+    lo_w, hi_w = max(k - STEERING_WINDOW, 0), min(k + STEERING_WINDOW + 1, tr.num_steps)
+    hw = tr.heading[row, lo_w:hi_w]
+    rear_v = _rear_velocity(tr, row, k, d)
+    steering = float(logged_steering(tr.x[row, lo_w:hi_w] - d * np.cos(hw), tr.y[row, lo_w:hi_w] - d * np.sin(hw),
+                                     hw, np.full(len(hw), rear_v[0] * np.cos(h) + rear_v[1] * np.sin(h)),
+                                     tr.valid[row, lo_w:hi_w], vehicle)[k - lo_w])
     speed = float(np.hypot(tr.vx[row, k], tr.vy[row, k]))
     return np.array([speed, accel, yaw_rate, steering])
 

@@ -117,7 +117,7 @@ class EgoStates:
         ayw = np.gradient(vy_w, dt) if len(h) > 1 else np.zeros_like(h)
         ax = c * axw + s * ayw
         ay = -s * axw + c * ayw
-        steering = _logged_steering(x, y, h, vx, tracks.valid[row], vehicle)
+        steering = logged_steering(x, y, h, vx, tracks.valid[row], vehicle)
         return EgoStates(x=x, y=y, heading=h.astype(np.float64), vx=vx, vy=vy, ax=ax, ay=ay,
                          yaw_rate=yaw_rate, steering_angle=steering)
 
@@ -152,7 +152,7 @@ class SimulationLog:
         return EgoStates.from_track(tracks, self.scenario.ego_index, self.vehicle)
 
 
-def _logged_steering(x: NDArray[np.float64], y: NDArray[np.float64], heading: NDArray[np.float64],
+def logged_steering(x: NDArray[np.float64], y: NDArray[np.float64], heading: NDArray[np.float64],
                      vx: NDArray[np.float64], valid: NDArray[np.bool_],
                      vehicle: VehicleParameters) -> NDArray[np.float64]:
     """Tire steering angles (T,) of a logged rear-axle path: arctan(wheelbase * curvature), the
