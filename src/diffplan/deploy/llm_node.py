@@ -37,8 +37,8 @@ import numpy as np
 
 from diffplan.deploy import messages as msg
 from diffplan.deploy.config import DeployConfig, ScenarioLibrary
-from diffplan.deploy.dds import LATCHED_QOS, Bus, Inbox
-from diffplan.deploy.planner_node import InputAssembler
+from diffplan.deploy.dds import Bus
+from diffplan.deploy.listener import InputAssembler, WorldListener
 from diffplan.deploy.world_node import write_json
 from diffplan.errors import DiffplanError
 from diffplan.planning.interface import PlannerInitialization, PlannerInput
@@ -128,40 +128,24 @@ class LlmNode:
         self.library = library or ScenarioLibrary()
         self.device = device
         self.stats = LlmStats()
-        late = self.cfg.late_message_s
-        self.route_in = bus.inbox("route", msg.RouteMsg, msg.decode_route, qos=LATCHED_QOS)
-        self.world_in: dict[str, Inbox[Any]] = {
-            "ego": bus.inbox("ego_state", msg.EgoStateMsg, msg.decode_ego_state, max_age_s=late),
-            "objects": bus.inbox("objects", msg.ObjectsMsg, msg.decode_objects, max_age_s=late),
-            "lights": bus.inbox("traffic_lights", msg.TrafficLightsMsg, msg.decode_traffic_lights, max_age_s=late),
-        }
+        self.world = WorldListener(bus)
+        self.inputs: InputAssembler = self.world.inputs
         self.feature_out = bus.outbox("semantic_feature", msg.SemanticFeatureMsg)
-        self.inputs = InputAssembler()
-        self.route: msg.RouteInfo | None = None
         self.init: PlannerInitialization | None = None
         self.last_iteration = -1  #: the newest iteration given to the scheduler in this episode
-        self.shutdown = False
-        self._heard_ns: int | None = None
+
+    @property
+    def route(self) -> msg.RouteInfo | None:
+        """The current episode's route (None before the first)."""
+        return self.world.route
 
     # ------------------------------------------------------------------ messages
     def drain(self) -> None:
         """Take every new message; a new episode resets the scheduler."""
-        for info in self.route_in.poll():
-            self._heard_ns = time.time_ns()
-            if info.status == msg.RouteStatus.SHUTDOWN:
-                self.shutdown = True
-            elif self.route is None or info.episode != self.route.episode:
-                self._start_episode(info)
-        for kind, inbox in self.world_in.items():
-            for frame in inbox.poll():
-                self._heard_ns = time.time_ns()
-                why = self.inputs.add(kind, frame, inbox.topic)
-                if why is not None:
-                    inbox.reject(why)
+        self.world.drain(self._start_episode)
 
     def _start_episode(self, info: msg.RouteInfo) -> None:
-        self.route, self.init, self.last_iteration = info, None, -1
-        self.inputs.reset(info.episode)
+        self.init, self.last_iteration = None, -1
         self.source.semantic.reset()
         try:
             scenario = self.library.get(info.ref)
@@ -222,14 +206,10 @@ class LlmNode:
         return msg.SemanticFeature(meta, r.episode, r.ref.scenario_id, inp.iteration, complexity, rec.reuse,
                                    vec.astype(np.float32))
 
-    def _world_gone(self) -> bool:
-        return self._heard_ns is not None and (time.time_ns() - self._heard_ns) / 1e9 > self.cfg.world_timeout_s
-
     def run(self, on_stats: Callable[[LlmStats], None] | None = None, stats_every_s: float = 1.0) -> LlmStats:
         """Process iterations as they come until SHUTDOWN, a silent world, a dead parent or ``stop()``."""
-        parent = os.getppid()
         last_stats = time.monotonic()
-        while not (self.shutdown or self.stop() or self._world_gone() or os.getppid() != parent):
+        while (why := self.world.exit_reason(self.stop)) is None:
             self.drain()
             published = self.process()
             if published is None:
@@ -239,8 +219,6 @@ class LlmNode:
                 self._collect_rejections()
                 on_stats(self.stats)
                 last_stats = now
-        why = ("SHUTDOWN from the world" if self.shutdown else "stop requested" if self.stop()
-               else "world silent" if self._world_gone() else "parent process gone")
         log.info("LLM node exits (%s): %d steps, %d LLM calls, %d skipped iterations", why, self.stats.steps,
                  self.stats.calls, self.stats.skipped)
         self._collect_rejections()
@@ -249,10 +227,7 @@ class LlmNode:
         return self.stats
 
     def _collect_rejections(self) -> None:
-        total: Counter[str] = Counter()
-        for inbox in [self.route_in, *self.world_in.values()]:
-            total += inbox.rejected
-        self.stats.rejected = total
+        self.stats.rejected = self.world.rejected()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

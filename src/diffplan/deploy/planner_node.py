@@ -35,11 +35,12 @@ from numpy.typing import NDArray
 
 from diffplan.deploy import messages as msg
 from diffplan.deploy.config import DeployConfig, ScenarioLibrary
-from diffplan.deploy.dds import LATCHED_QOS, Bus, Inbox
+from diffplan.deploy.dds import Bus
+from diffplan.deploy.listener import InputAssembler, WorldListener
 from diffplan.deploy.world_node import write_json
 from diffplan.errors import DiffplanError
 from diffplan.evaluation.planners import PlannerSpec, build_planner, parse_options
-from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput
+from diffplan.planning.interface import Planner, PlannerInitialization
 
 log = logging.getLogger("diffplan.deploy.planner")
 
@@ -49,48 +50,6 @@ class SemanticFeatureConsumer(Protocol):
     """A planner that uses the LLM node's semantic feature (``LearnedPlanner.set_semantic_feature``)."""
 
     def set_semantic_feature(self, feature: NDArray[np.float32] | None, age_s: float | None) -> None: ...
-
-
-class InputAssembler:
-    """Pairs the ego state, objects and lights of one iteration of the current episode."""
-
-    keep = 8  #: iterations kept per stream while waiting for the other two
-
-    def __init__(self) -> None:
-        self.episode = -1
-        self._frames: dict[str, dict[int, Any]] = {"ego": {}, "objects": {}, "lights": {}}
-
-    def reset(self, episode: int) -> None:
-        self.episode = episode
-        for d in self._frames.values():
-            d.clear()
-
-    def add(self, kind: str, frame: msg.EgoFrame | msg.ObjectsFrame | msg.LightsFrame,
-            topic: str) -> msg.MessageRejected | None:
-        """Keep a frame, or say why it is dropped (other episode, or older than one already held)."""
-        frames = self._frames[kind]
-        if frame.episode != self.episode:
-            return msg.MessageRejected(topic, "episode", frame.episode, f"the current episode is {self.episode}",
-                                       msg.Reason.OTHER_EPISODE)
-        if frames and frame.iteration < max(frames):
-            return msg.MessageRejected(topic, "iteration", frame.iteration,
-                                       f"older than iteration {max(frames)} already received",
-                                       msg.Reason.OUT_OF_ORDER)
-        frames[frame.iteration] = frame  # the same iteration again (the world waiting at t = 0) replaces it
-        while len(frames) > self.keep:
-            frames.pop(min(frames))
-        return None
-
-    def newest(self) -> tuple[PlannerInput, msg.EgoFrame] | None:
-        """The planner input of the newest complete iteration, with its ego frame."""
-        common = set(self._frames["ego"]) & set(self._frames["objects"]) & set(self._frames["lights"])
-        if not common:
-            return None
-        k = max(common)
-        ego: msg.EgoFrame = self._frames["ego"][k]
-        inp = PlannerInput(iteration=k, time_s=ego.time_s, ego_history=ego.ego,
-                           agents=self._frames["objects"][k].agents, traffic_lights=self._frames["lights"][k].lights)
-        return inp, ego
 
 
 @dataclass
@@ -125,24 +84,20 @@ class PlannerNode:
         self.stop = stop
         self.library = library or ScenarioLibrary()
         self.stats = PlannerStats()
-        late = self.cfg.late_message_s
-        self.route_in = bus.inbox("route", msg.RouteMsg, msg.decode_route, qos=LATCHED_QOS)
-        self.world_in: dict[str, Inbox[Any]] = {
-            "ego": bus.inbox("ego_state", msg.EgoStateMsg, msg.decode_ego_state, max_age_s=late),
-            "objects": bus.inbox("objects", msg.ObjectsMsg, msg.decode_objects, max_age_s=late),
-            "lights": bus.inbox("traffic_lights", msg.TrafficLightsMsg, msg.decode_traffic_lights, max_age_s=late),
-        }
+        self.world = WorldListener(bus)
+        self.inputs: InputAssembler = self.world.inputs
         self.feature_in = bus.inbox("semantic_feature", msg.SemanticFeatureMsg, msg.decode_semantic_feature,
                                     max_age_s=self.cfg.feature_max_age_s)
         self.trajectory_out = bus.outbox("trajectory", msg.TrajectoryMsg)
         self.status_out = bus.outbox("planner_status", msg.PlannerStatusMsg)
-        self.inputs = InputAssembler()
         self.planner: Planner | None = None
-        self.route: msg.RouteInfo | None = None
         self.feature: msg.SemanticFeature | None = None
-        self.shutdown = False
-        self._heard_ns: int | None = None
         self._reinitialised = False
+
+    @property
+    def route(self) -> msg.RouteInfo | None:
+        """The current episode's route (None before the first)."""
+        return self.world.route
 
     # ------------------------------------------------------------------ messages
     def _status(self, state: msg.PlannerState, detail: str = "") -> None:
@@ -152,18 +107,7 @@ class PlannerNode:
 
     def drain(self) -> None:
         """Take every new message; a new episode (re)initialises the planner."""
-        for info in self.route_in.poll():
-            self._heard_ns = time.time_ns()
-            if info.status == msg.RouteStatus.SHUTDOWN:
-                self.shutdown = True
-            elif self.route is None or info.episode != self.route.episode:
-                self._start_episode(info)
-        for kind, inbox in self.world_in.items():
-            for frame in inbox.poll():
-                self._heard_ns = time.time_ns()
-                why = self.inputs.add(kind, frame, inbox.topic)
-                if why is not None:
-                    inbox.reject(why)
+        self.world.drain(self._start_episode)
         for feat in self.feature_in.poll():
             if self.route is None or feat.episode != self.route.episode:
                 self.feature_in.reject(msg.MessageRejected(self.feature_in.topic, "episode", feat.episode,
@@ -176,8 +120,7 @@ class PlannerNode:
         t0 = time.perf_counter()
         if self.planner is not None:
             self.planner.close()
-        self.planner, self.route, self.feature = None, info, None
-        self.inputs.reset(info.episode)
+        self.planner, self.feature = None, None
         self._reinitialised = True
         self._status(msg.PlannerState.INITIALIZING)
         try:
@@ -238,16 +181,12 @@ class PlannerNode:
                                                         traj))
         return True
 
-    def _world_gone(self) -> bool:
-        return self._heard_ns is not None and (time.time_ns() - self._heard_ns) / 1e9 > self.cfg.world_timeout_s
-
     def run(self, on_stats: Callable[[PlannerStats], None] | None = None, stats_every_s: float = 2.0) -> PlannerStats:
         """The 5 Hz loop until SHUTDOWN, a silent world, a dead parent or ``stop()``."""
         period = 1.0 / self.cfg.planner_hz
-        parent = os.getppid()
         next_due = time.monotonic()
         last_stats = next_due
-        while not (self.shutdown or self.stop() or self._world_gone() or os.getppid() != parent):
+        while (why := self.world.exit_reason(self.stop)) is None:
             self.drain()
             if self._reinitialised:  # initialisation time is neither a deadline miss nor skipped ticks
                 self._reinitialised = False
@@ -269,8 +208,6 @@ class PlannerNode:
                 self._collect_rejections()
                 on_stats(self.stats)
                 last_stats = end
-        why = ("SHUTDOWN from the world" if self.shutdown else "stop requested" if self.stop()
-               else "world silent" if self._world_gone() else "parent process gone")
         log.info("planner node exits (%s): %d plans, %d deadline misses", why, self.stats.plans,
                  self.stats.deadline_misses)
         if self.planner is not None:
@@ -281,11 +218,7 @@ class PlannerNode:
         return self.stats
 
     def _collect_rejections(self) -> None:
-        total: Counter[str] = Counter()
-        inboxes: list[Inbox[Any]] = [self.route_in, self.feature_in, *self.world_in.values()]
-        for inbox in inboxes:
-            total += inbox.rejected
-        self.stats.rejected = total
+        self.stats.rejected = self.world.rejected(self.feature_in)
 
 
 def _node_options(pairs: list[str]) -> tuple[tuple[str, str], ...]:
