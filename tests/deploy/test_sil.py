@@ -138,5 +138,5 @@ def test_sil_command_rejects_bad_input_before_starting_anything(road_archive: Pa
     res = subprocess.run([sys.executable, "-m", "diffplan.cli", "sil", "--data", str(road_archive), "--scenario",
                           "road", "--planner", "pdm-open", "-o", str(tmp_path / "y")], capture_output=True, text=True,
                          timeout=120)
-    assert res.returncode == 2 and "unknown planner 'pdm-open'; known: log-replay, idm" in res.stderr
+    assert res.returncode == 2 and "--planner: invalid choice: 'pdm-open' (choose from 'log-replay'" in res.stderr
     assert not (tmp_path / "y").exists()
