@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -98,9 +100,20 @@ def demo_cmd(args: argparse.Namespace) -> int:
     from diffplan.training.train import train
 
     run = out / "model"
-    train("tiny", out / "dataset", run, overrides={"epochs": args.epochs, "batch_size": 32,
-                                                    "warmup_epochs": min(1.0, float(args.epochs))},
-          progress=not args.no_progress)
+    # trained aside and moved into place once finished: a rerun replaces the last demo's model, an
+    # interrupted one leaves it as it was
+    fresh = out / f".model-{os.getpid()}"
+    shutil.rmtree(fresh, ignore_errors=True)
+    try:
+        train("tiny", out / "dataset", fresh, overrides={"epochs": args.epochs, "batch_size": 32,
+                                                          "warmup_epochs": min(1.0, float(args.epochs))},
+              progress=not args.no_progress)
+        if run.exists():
+            console.print(f"replacing the previous demo model in {run}")
+            shutil.rmtree(run)
+        fresh.rename(run)
+    finally:
+        shutil.rmtree(fresh, ignore_errors=True)
     _stage(console, "4/5 closed-loop evaluation: learned planner vs IDM vs PDM-Closed")
     scenarios = round_robin(validation_scenarios(data, out / "dataset"), args.max_scenarios)
     console.print(f"{len(scenarios)} scenarios: " + ", ".join(sorted({s.metadata.scenario_type for s in scenarios})))
