@@ -124,12 +124,7 @@ def test_render_writes_a_png(data_root: Path, tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_the_cli_knows_exactly_the_planners_the_evaluator_builds(tmp_path: Path) -> None:
-    from diffplan.cli import PLANNER_NAMES
-    from diffplan.evaluation.planners import PLANNERS
-
-    assert set(PLANNER_NAMES) == set(PLANNERS)
-    # a misspelt planner is refused by the parser, before any data is read
+def test_a_misspelt_planner_is_refused_before_any_data_is_read(tmp_path: Path) -> None:
     res = run_cli("evaluate", "--planner", "log_replay", "--data", str(tmp_path / "absent"), "-o", str(tmp_path / "o"))
     assert res.returncode == 2 and "invalid choice: 'log_replay'" in res.stderr
     assert not (tmp_path / "o").exists()

@@ -8,10 +8,10 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from diffplan.errors import DiffplanError
+from diffplan.evaluation.planners import PLANNERS
 
-#: the planners ``evaluate`` and ``sil`` build by name (``diffplan.evaluation.planners.PLANNERS``;
-#: a test keeps the two in step, so a misspelt name fails before any data is loaded)
-PLANNER_NAMES = ("log-replay", "idm", "pdm-closed", "learned", "remote")
+#: the planners ``evaluate`` and ``sil`` build by name: a misspelt one fails before data is loaded
+PLANNER_NAMES = tuple(PLANNERS)
 
 
 def _data_parser(sub: argparse._SubParsersAction) -> None:

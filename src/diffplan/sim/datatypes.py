@@ -169,7 +169,7 @@ def logged_steering(x: NDArray[np.float64], y: NDArray[np.float64], heading: NDA
         return np.zeros(n)
     ok = valid & np.isfinite(x) & np.isfinite(y) & np.isfinite(heading)
     step = np.where(ok[1:] & ok[:-1], np.hypot(np.diff(x), np.diff(y)), 0.0)
-    arc = np.concatenate([[0.0], np.cumsum(np.where(np.isfinite(step), step, 0.0))])
+    arc = np.concatenate([[0.0], np.cumsum(step)])
     lo = np.maximum(np.arange(n) - STEERING_WINDOW, 0)
     hi = np.minimum(np.arange(n) + STEERING_WINDOW, n - 1)
     ds = arc[hi] - arc[lo]
