@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -44,6 +45,9 @@ def every_pid(report_pids: dict[str, list[int]]) -> list[int]:
 @pytest.mark.slow
 def test_planner_killed_mid_run_is_restarted_and_the_world_drives_on(
         deploy_cfg: DeployConfig, road_archive: Path, tmp_path: Path) -> None:
+    # a warm restart can take under the default 0.5 s: count any plan older than one planner period
+    # (0.2 s) plus a world step as stale, so that the outage shows however fast the restart is
+    deploy_cfg = dataclasses.replace(deploy_cfg, stale_trajectory_s=0.25)
     run = SilRun(data=(str(road_archive),), scenario_ids=("road",), planner=PlannerSpec("idm"),
                  out_dir=tmp_path / "run", seconds=6.0, deploy=deploy_cfg, animation=False)
     killed: list[int] = []
