@@ -186,6 +186,17 @@ def test_lapack_solve_float32_and_an_indefinite_scene() -> None:
     x = factor.solve(rhs)
     assert not bool(x[1].any())  # no step for that scene
     assert torch.allclose(x[[0, 2]], x64[[0, 2]], rtol=1e-9, atol=1e-11)  # the others are untouched
+    # failures at both ends: the scenes factored before a failure are kept, the rest resumes after it
+    band4 = random_band(4, 10, seed=10)
+    rhs4 = torch.randn(4, 10, 4, generator=torch.Generator().manual_seed(11), dtype=F64)
+    good = solve_lapack(band4, rhs4)
+    bad4 = band4.clone()
+    bad4[[0, 3]] = -bad4[[0, 3]]
+    factor4 = LapackFactor.of(bad4)
+    assert factor4.failed == [0, 3]
+    x4 = factor4.solve(rhs4)
+    assert not bool(x4[[0, 3]].any())
+    assert torch.allclose(x4[1:3], good[1:3], rtol=1e-9, atol=1e-11)
     with pytest.raises(ValueError, match="CPU"):
         LapackFactor.of(band.to("meta"))
 

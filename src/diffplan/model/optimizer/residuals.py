@@ -89,7 +89,7 @@ class ReferenceLine:
     # operands of :meth:`select`
     point_sq: Tensor  # (B, 1, P) |r|^2, +inf at invalid points
     points_m2t: Tensor  # (B, 2, P) -2 r^T
-    seg_search: Tensor  # (B, S, 6): a (2), ab (2), 1/|ab|^2, 0 or +inf at invalid segments
+    seg_search: Tensor  # (6, B, S): a (2), ab (2), 1/|ab|^2, 0 or +inf at invalid segments
 
     @staticmethod
     def from_problem(problem: RefinementProblem) -> ReferenceLine:
@@ -131,7 +131,7 @@ class ReferenceLine:
             point_sq=torch.where(point_valid, (points * points).sum(-1), inf)[:, None],
             points_m2t=-2.0 * points.mT,
             seg_search=torch.cat([segments[..., :4], segments[..., _INV_LEN2, None],
-                                  torch.where(valid, 0.0, inf)[..., None]], dim=-1),
+                                  torch.where(valid, 0.0, inf)[..., None]], dim=-1).permute(2, 0, 1).contiguous(),
         )
 
     @torch.no_grad()
@@ -147,17 +147,22 @@ class ReferenceLine:
         squared distance, the lowest index. The choice is not differentiated.
         """
         b, m = p.shape[:2]
-        point = torch.baddbmm(self.point_sq, p, self.points_m2t).min(dim=-1).indices
+        # |r|^2 - 2 p.r; bmm then an in-place add: baddbmm would first copy the broadcast |r|^2
+        near_sq = torch.bmm(p, self.points_m2t).add_(self.point_sq)
+        if near_sq.device.type == "cpu":  # numpy's argmin is about twice as fast (same first-index ties)
+            point = torch.from_numpy(near_sq.numpy().argmin(axis=-1))
+        else:
+            point = near_sq.argmin(dim=-1)
         window = _window(point, SEARCH_WINDOW // 2, SEARCH_WINDOW - SEARCH_WINDOW // 2, self.seg_valid.shape[1] - 1)
-        flat = window.reshape(b, -1)
-        near = torch.gather(self.seg_search, 1, flat[..., None].expand(-1, -1, 6)).reshape(b, m, -1, 6)
-        rel = p[:, :, None] - near[..., 0:2]
-        ab = near[..., 2:4]
-        t = ((rel * ab).sum(-1) * near[..., 4]).clamp_(0.0, 1.0)
-        off = rel - t[..., None] * ab
-        d2 = (off * off).sum(-1) + near[..., 5]
+        # one gather of the six per-segment operands, each then a contiguous (B, M, W) tensor
+        index = window.reshape(1, b, -1).expand(self.seg_search.shape[0], -1, -1)
+        ax, ay, abx, aby, inv_len2, penalty = torch.gather(self.seg_search, 2, index).view(-1, b, m, SEARCH_WINDOW)
+        relx, rely = p[..., 0:1] - ax, p[..., 1:2] - ay
+        t = ((relx * abx + rely * aby) * inv_len2).clamp_(0.0, 1.0)
+        offx, offy = relx - t * abx, rely - t * aby
+        d2 = offx * offx + offy * offy + penalty
         tol = tie_tolerance(p.dtype)
-        tie = d2 <= d2.min(dim=-1, keepdim=True).values * (1.0 + tol) + tol
+        tie = d2 <= d2.amin(dim=-1, keepdim=True) * (1.0 + tol) + tol
         pick = tie.to(torch.int8).argmax(dim=-1, keepdim=True)  # the first (lowest index) tied segment
         return torch.gather(window, 2, pick)[..., 0], point
 

@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from scipy.linalg.lapack import dpbtrf, dpbtrs
 from torch import Tensor
 from torch.autograd.function import once_differentiable
+from torch.nn import functional
 
 from diffplan.model.optimizer.objective import Linearization, Objective
 
@@ -224,24 +225,35 @@ class _Factor:
 BAND_ROWS = 12
 
 
-def band_to_lapack(band: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Bands (B, T, 3, 4, 4) -> (B, 4T, 12): row c of scene b holds H_b[c + k, c] at column k.
+@lru_cache(maxsize=16)
+def _lapack_plan(horizon: int) -> Tensor:
+    """Index of each LAPACK band entry (4T x 12, flattened) in the flattened band (T, 3, 4, 4).
 
     Band block (i, d) entry (r, c) is H[4 (i + d) + c, 4 i + r] (lower triangle): column
-    4 i + r, offset k = 4 d + c - r; one slice per (d, r). Blocks past the horizon are left
-    out, so that scenes stacked one after the other stay uncoupled: they form one banded
-    matrix of bandwidth 11 whose Fortran band storage (12, 4TB) is the transpose of this
-    array's (4TB, 12) view, so LAPACK gets it without a copy.
+    4 i + r, offset k = 4 d + c - r. Entries with no band value (the upper triangle of a
+    diagonal block, blocks past the horizon) point one past the end, at an appended zero.
     """
-    b, horizon = band.shape[:2]
-    out = np.zeros((b, horizon, 4, BAND_ROWS))
-    for d in range(3):
-        if horizon <= d:
-            break
+    source = np.arange(horizon * 48).reshape(horizon, 3, 4, 4)
+    index = np.full((horizon, 4, BAND_ROWS), horizon * 48)
+    for d in range(min(3, horizon)):
         for r in range(4):
             first = r if d == 0 else 0  # the diagonal block's lower triangle only
-            out[:, : horizon - d, r, 4 * d + first - r : 4 * d + 4 - r] = band[:, : horizon - d, d, r, first:]
-    return out.reshape(b, 4 * horizon, BAND_ROWS)
+            index[: horizon - d, r, 4 * d + first - r : 4 * d + 4 - r] = source[: horizon - d, d, r, first:]
+    return torch.from_numpy(index.reshape(-1))
+
+
+def band_to_lapack(band: Tensor) -> NDArray[np.float64]:
+    """Bands (B, T, 3, 4, 4) -> (B, 4T, 12) float64: row c of scene b holds H_b[c + k, c] at column k.
+
+    Blocks past the horizon are left out, so that scenes stacked one after the other stay
+    uncoupled: they form one banded matrix of bandwidth 11 whose Fortran band storage
+    (12, 4TB) is the transpose of this array's (4TB, 12) view, so LAPACK gets it without a copy.
+    The result is a fresh array (the factorisation may overwrite it).
+    """
+    b, horizon = band.shape[:2]
+    flat = torch.cat([band.detach().reshape(b, -1), band.new_zeros(b, 1)], dim=1)
+    picked = flat.index_select(1, _lapack_plan(horizon)).to(torch.float64)
+    return picked.numpy().reshape(b, 4 * horizon, BAND_ROWS)
 
 
 class LapackFactor:
@@ -254,18 +266,26 @@ class LapackFactor:
     """
 
     def __init__(self, lapack_band: NDArray[np.float64]) -> None:
+        """``lapack_band`` (B, 4T, 12), C-contiguous float64; it is overwritten by the factor."""
         b, n, _ = lapack_band.shape
-        ab = np.array(lapack_band, dtype=np.float64, order="C")  # owned: a failed scene is edited in place
+        ab = lapack_band
         self.failed: list[int] = []
-        while True:
-            factor, info = dpbtrf(ab.reshape(b * n, BAND_ROWS).T, lower=1)
+        start = 0
+        while start < b:
+            # scenes are uncoupled and factored in order: on a failure the scenes before it are
+            # done, so the failed one becomes the identity (its own factor) and the rest goes on
+            part = ab[start:]
+            factor, info = dpbtrf(part.reshape(-1, BAND_ROWS).T, lower=1, overwrite_ab=1)
+            if not np.shares_memory(factor, part):
+                part[...] = factor.T.reshape(part.shape)
             if info <= 0:
                 break
-            scene = (info - 1) // n
+            scene = start + (info - 1) // n
             self.failed.append(scene)
             ab[scene] = 0.0
             ab[scene, :, 0] = 1.0
-        self.factor = factor
+            start = scene + 1
+        self.factor = ab.reshape(b * n, BAND_ROWS).T
         self.shape = (b, n)
 
     def solve_numpy(self, rhs: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -286,7 +306,17 @@ class LapackFactor:
     def of(band: Tensor, steps: int = 0) -> LapackFactor:
         if band.device.type != "cpu":
             raise ValueError("the LAPACK solve runs on CPU tensors only")
-        return LapackFactor(band_to_lapack(band.detach().numpy().astype(np.float64, copy=False)))
+        return LapackFactor(band_to_lapack(band))
+
+
+# the gradient factor of the band blocks d = 0, 1, 2 (see :class:`_SPDBandSolve`)
+_BLOCK_SCALE = torch.tensor([-0.5, -1.0, -1.0]).view(3, 1, 1)
+
+
+def _ahead(values: Tensor) -> Tensor:
+    """(B, T, 4) -> (B, T, 3, 4) holding the values of steps i, i + 1, i + 2 at step i (zero past T)."""
+    padded = functional.pad(values, (0, 0, 0, 2))
+    return torch.stack([padded[:, d : d + values.shape[1]] for d in range(3)], dim=2)
 
 
 class _SPDBandSolve(torch.autograd.Function):
@@ -312,14 +342,11 @@ class _SPDBandSolve(torch.autograd.Function):
     def backward(ctx: Any, grad_x: Tensor) -> tuple[Tensor, Tensor, None]:
         (x,) = ctx.saved_tensors
         g = ctx.factor.solve(grad_x)
-        horizon = x.shape[1]
-        grad_band = x.new_zeros(*x.shape[:2], 3, 4, 4)
-        outer = g[..., :, None] * x[..., None, :]
-        grad_band[:, :, 0] = -0.5 * (outer + outer.mT)
-        for d in (1, 2):
-            if horizon > d:
-                grad_band[:, : horizon - d, d] = -(g[:, :-d, :, None] * x[:, d:, None, :]
-                                                   + x[:, :-d, :, None] * g[:, d:, None, :])
+        # block (i, d) pairs step i with step i + d: -(g_i x_{i+d}^T + x_i g_{i+d}^T), halved for d = 0
+        x_ahead, g_ahead = _ahead(x), _ahead(g)
+        grad_band = torch.addcmul(g[:, :, None, :, None] * x_ahead[:, :, :, None, :],
+                                  x[:, :, None, :, None], g_ahead[:, :, :, None, :])
+        grad_band *= _BLOCK_SCALE.to(grad_band)
         return grad_band, g, None
 
 
