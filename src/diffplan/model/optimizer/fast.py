@@ -19,7 +19,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import lru_cache
+from typing import Any, Generic, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -56,6 +57,23 @@ def residual_dim(names: tuple[str, ...], config: ResidualConfig, horizon: int) -
               "safety": len(config.steps_within(config.safety_steps, horizon)),
               "jerk": horizon - 1, "steering_rate": horizon - 1}
     return sum(counts.get(name, horizon) * _ROWS.get(name, 1) for name in names)
+
+
+_T = TypeVar("_T")
+
+
+class _lazy(Generic[_T]):  # lower case: used like ``functools.cached_property``
+    """``cached_property`` without its per-instance lock (Python 3.11 takes one on every first
+    access, a noticeable share of a 5 ms refinement with a dozen lazy values per point)."""
+
+    def __init__(self, compute: Callable[[Any], _T]) -> None:
+        self.compute = compute
+        self.name = compute.__name__
+
+    def __get__(self, instance: Any, owner: type | None = None) -> _T:
+        value = self.compute(instance)
+        instance.__dict__[self.name] = value  # later reads find it there, before this descriptor
+        return value
 
 
 # ------------------------------------------------------------------ the reference line
@@ -106,23 +124,34 @@ class _Line:
             np.where(order == first, -np.inf, 0.0), np.where(order == last, np.inf, 1.0),
             ab[:, 0] / seg_len, ab[:, 1] / seg_len, np.cumsum(length) - length, seg_len, seg_heading,
         ], axis=1)  # (S, 13)
-        self.search = np.ascontiguousarray(self.table[:, : self.PEN + 1])
+        # operands of ``select``: segment starts and directions as complex numbers, then
+        # 1/|ab|^2 and the invalid-segment penalty; the points as rows of one product
+        self.search_start = self.table[:, self.AX] + 1j * self.table[:, self.AY]
+        self.search_dir = self.table[:, self.ABX] + 1j * self.table[:, self.ABY]
+        self.search_dir_conj = np.conj(self.search_dir)
+        self.search_inv = np.ascontiguousarray(self.table[:, self.INV])
+        self.search_pen = np.ascontiguousarray(self.table[:, self.PEN])
         self.speed_limit = np.where(point_valid & mask, limit, 0.0)
-        self.point_sq = np.where(point_valid, (points * points).sum(-1), np.inf)
-        self.points_m2t = -2.0 * points.T
+        # [p, 1] @ points_aug = -2 p.r + |r|^2 (+inf at invalid points), which orders points like |p - r|^2
+        self.points_aug = np.concatenate([-2.0 * points.T, np.where(point_valid, (points * points).sum(-1),
+                                                                    np.inf)[None]])
         before = SEARCH_WINDOW // 2
         self.offsets = np.arange(-before, SEARCH_WINDOW - before)
 
     def select(self, p: F) -> tuple[I, I]:
-        """Nearest valid segment and point of points p (M, 2) (``ReferenceLine.select``)."""
-        point = np.argmin(self.point_sq + p @ self.points_m2t, axis=1)
+        """Nearest valid segment and point of points p (M, 2) (``ReferenceLine.select``).
+
+        The window search runs on complex numbers (x + iy): fewer array operations, the same
+        products and sums as the real formulas."""
+        augmented = np.ones((len(p), 3))
+        augmented[:, :2] = p
+        point = np.argmin(augmented @ self.points_aug, axis=1)
         window = np.minimum(np.maximum(point[:, None] + self.offsets, 0), len(self.table) - 1)
-        near = self.search[window]  # (M, W, 6)
-        rx, ry = p[:, 0, None] - near[..., 0], p[:, 1, None] - near[..., 1]
-        abx, aby = near[..., 2], near[..., 3]
-        t = np.minimum(np.maximum((rx * abx + ry * aby) * near[..., 4], 0.0), 1.0)
-        ox, oy = rx - t * abx, ry - t * aby
-        d2 = ox * ox + oy * oy + near[..., 5]
+        rel = (p[:, 0] + 1j * p[:, 1])[:, None] - self.search_start[window]  # (M, W)
+        ab = self.search_dir[window]
+        t = np.minimum(np.maximum((rel * self.search_dir_conj[window]).real * self.search_inv[window], 0.0), 1.0)
+        off = rel - t * ab
+        d2 = off.real * off.real + off.imag * off.imag + self.search_pen[window]
         tie = d2 <= d2.min(axis=1, keepdims=True) * (1.0 + _TIE) + _TIE
         return window[np.arange(len(p)), np.argmax(tie, axis=1)], point
 
@@ -149,7 +178,9 @@ class _Agents:
     d: F
     d_safe: F  # (N, 1)
     behind: F  # (N, 1) -(L_ego + L_a)/2, the corridor's rear limit
+    ahead: F  # (N, 1) d_safe + the look-ahead margin, its front limit
     lateral: F  # (N, 1) the corridor's half width
+    columns: I  # (K,) 0..K-1
 
 
 class _Scene:
@@ -163,23 +194,14 @@ class _Scene:
         self.current = _np(problem.current)
         self.line = _Line(_np(problem.ref_xy), problem.ref_mask[0].cpu().numpy(), _np(problem.ref_heading),
                           _np(problem.ref_speed_limit))
-        self.safety_index = np.array([s - 1 for s in config.steps_within(config.safety_steps, horizon)], dtype=np.intp)
-        self.heading_mask = np.zeros(horizon)
-        self.heading_mask[[s - 1 for s in config.steps_within(config.heading_steps, horizon)]] = 1.0
-        self.last_invalid = np.ones(horizon)  # jerk and steering rate: the last slot holds nothing
-        self.last_invalid[-1] = 0.0
+        layout = _layout(names, config, horizon)
+        self.safety_index, self.heading_mask, self.last_invalid = (layout.safety_index, layout.heading_mask,
+                                                                   layout.last_invalid)
+        self.offsets, self.template = layout.offsets, layout.template
         self.wheelbase = float(problem.wheelbase)
         self.agents = self._agents(problem, _scalar(problem.ego_length), _scalar(problem.ego_width))
-        self.offsets = {n: int(o) for n, o in zip(names, np.cumsum([0] + [_ROWS.get(n, 1) for n in names]))}
-        rows = sum(_ROWS.get(n, 1) for n in names)
-        self.row_weight = np.zeros((horizon, rows))
-        self.template = np.zeros((horizon, rows, 12))
-        for name, w in zip(names, weights):
-            present = float(self.line.present) if name in _NEEDS_REFERENCE else 1.0
-            o = self.offsets[name]
-            self.row_weight[:, o : o + _ROWS.get(name, 1)] = (w * self._valid(name) * present)[:, None]
-            for row, col, value in self._constants(name):
-                self.template[:, o + row, col] = value
+        present = np.where(layout.needs_reference, float(self.line.present), 1.0)
+        self.row_weight = layout.row_valid * (np.asarray(weights) * present)[layout.row_group]
 
     def _agents(self, problem: RefinementProblem, ego_length: float, ego_width: float) -> _Agents:
         idx = self.safety_index
@@ -194,31 +216,58 @@ class _Scene:
         size = _np(problem.agent_size)
         length, width = size[:, :1], size[:, 1:]
         cfg = self.config
-        return _Agents(x=x, y=y, valid=valid, s=s, d=d, d_safe=(ego_length + length) / 2.0 + cfg.safety_buffer,
-                       behind=-(ego_length + length) / 2.0,
-                       lateral=(ego_width + width) / 2.0 + cfg.corridor_lateral_margin)
+        d_safe = (ego_length + length) / 2.0 + cfg.safety_buffer
+        return _Agents(x=x, y=y, valid=valid, s=s, d=d, d_safe=d_safe, behind=-(ego_length + length) / 2.0,
+                       ahead=d_safe + cfg.corridor_lookahead_margin,
+                       lateral=(ego_width + width) / 2.0 + cfg.corridor_lateral_margin, columns=np.arange(len(idx)))
 
-    def _valid(self, name: str) -> F:
-        """(T,) 1.0 on the slots that hold a residual of group ``name``."""
-        if name in ("jerk", "steering_rate"):
-            return self.last_invalid
-        if name == "lane_heading":
-            return self.heading_mask
-        valid = np.ones(self.horizon)
-        if name == "safety":
-            valid[:] = 0.0
-            valid[self.safety_index] = 1.0
-        return valid
+@dataclass(frozen=True)
+class _Layout:
+    """What a scene's rows look like for a set of groups and a horizon (shared by all scenes)."""
 
-    def _constants(self, name: str) -> list[tuple[int, int, F | float]]:
-        """(row, window column, value) of the Jacobian entries that do not depend on u."""
-        if name == "speed":
-            return [(0, 7, 1.0)]
-        if name == "lane_heading":
-            return [(0, 6, self.heading_mask)]
-        if name == "kinematics":
-            return [(0, 0, -1.0), (0, 4, 1.0), (1, 1, -1.0), (1, 5, 1.0)]
-        return []
+    offsets: dict[str, int]  # first row of each group
+    row_group: I  # (rows,) the group (index into ``names``) of each row
+    row_valid: F  # (T, rows) 1.0 on the slots that hold a residual
+    needs_reference: B  # (G,) the group is undefined without a reference line
+    template: F  # (T, rows, 12) the Jacobian entries that do not depend on u
+    safety_index: I  # (K,) the safety slots
+    heading_mask: F  # (T,) 1.0 on the heading slots
+    last_invalid: F  # (T,) 1.0 except on the last slot (jerk, steering rate)
+
+
+@lru_cache(maxsize=32)
+def _layout(names: tuple[str, ...], config: ResidualConfig, horizon: int) -> _Layout:
+    safety_index = np.array([s - 1 for s in config.steps_within(config.safety_steps, horizon)], dtype=np.intp)
+    heading_mask = np.zeros(horizon)
+    heading_mask[[s - 1 for s in config.steps_within(config.heading_steps, horizon)]] = 1.0
+    last_invalid = np.ones(horizon)
+    last_invalid[-1] = 0.0
+    safety_valid = np.zeros(horizon)
+    safety_valid[safety_index] = 1.0
+    valid = {"jerk": last_invalid, "steering_rate": last_invalid, "lane_heading": heading_mask,
+             "safety": safety_valid}
+    constants: dict[str, list[tuple[int, int, F | float]]] = {
+        "speed": [(0, 7, 1.0)],
+        "lane_heading": [(0, 6, heading_mask)],
+        "kinematics": [(0, 0, -1.0), (0, 4, 1.0), (1, 1, -1.0), (1, 5, 1.0)],
+    }
+    counts = [_ROWS.get(n, 1) for n in names]
+    offsets = {n: int(o) for n, o in zip(names, np.cumsum([0, *counts]))}
+    rows = sum(counts)
+    row_valid = np.zeros((horizon, rows))
+    template = np.zeros((horizon, rows, 12))
+    for name in names:
+        o = offsets[name]
+        row_valid[:, o : o + _ROWS.get(name, 1)] = valid.get(name, np.ones(horizon))[:, None]
+        for row, col, value in constants.get(name, []):
+            template[:, o + row, col] = value
+    layout = _Layout(offsets=offsets, row_group=np.repeat(np.arange(len(names)), counts), row_valid=row_valid,
+                     needs_reference=np.array([n in _NEEDS_REFERENCE for n in names]), template=template,
+                     safety_index=safety_index, heading_mask=heading_mask, last_invalid=last_invalid)
+    for array in (layout.row_group, row_valid, layout.needs_reference, template, safety_index, heading_mask,
+                  last_invalid):
+        array.flags.writeable = False  # shared by every scene of this layout
+    return layout
 
 
 def _np(tensor: Tensor) -> F:
@@ -245,28 +294,31 @@ class _Context:
         self.states = s
         self.x, self.y, self.theta, self.v = s[:, 0], s[:, 1], s[:, 2], s[:, 3]
 
-    @cached_property
+    @_lazy
     def selection(self) -> tuple[I, I]:
         return self.scene.line.select(self.states[1:, :2])
 
-    @cached_property
+    @_lazy
     def projection(self) -> _Projection:
         return self.scene.line.project(self.x[1:], self.y[1:], self.selection[0])
 
-    @cached_property
+    @_lazy
     def acceleration(self) -> F:
         return (self.v[1:] - self.v[:-1]) / self.scene.config.dt
 
-    @cached_property
+    @_lazy
     def jerk(self) -> F:
         a = self.acceleration
-        return np.append(a[1:] - a[:-1], -a[-1]) * (self.scene.last_invalid / self.scene.config.dt)
+        jerk = np.empty_like(a)
+        np.subtract(a[1:], a[:-1], out=jerk[:-1])
+        jerk[-1] = -a[-1]
+        return jerk * (self.scene.last_invalid / self.scene.config.dt)
 
-    @cached_property
+    @_lazy
     def trig(self) -> tuple[F, F]:
         return np.cos(self.theta[:-1]), np.sin(self.theta[:-1])
 
-    @cached_property
+    @_lazy
     def steering(self) -> tuple[F, F, F]:
         """(delta, d delta / d theta_{t+1}, d delta / d v_t), (T,) each."""
         cfg, theta, v = self.scene.config, self.theta, self.v[:-1]
@@ -277,27 +329,33 @@ class _Context:
         d_speed = np.where(v >= cfg.min_curvature_speed, -d_kappa * kappa / speed, 0.0)
         return np.arctan(lk), d_kappa / (cfg.dt * speed), d_speed
 
-    @cached_property
+    @_lazy
     def safety(self) -> _SafetyTarget | None:
         scene = self.scene
-        agents, cfg, idx = scene.agents, scene.config, scene.safety_index
+        agents, idx = scene.agents, scene.safety_index
         if agents.x.shape[0] == 0 or len(idx) == 0:
             return None
         px, py = self.x[idx + 1], self.y[idx + 1]
         proj = self.projection
         ds = agents.s - proj.arc[idx]
-        corridor = (agents.valid & (ds > agents.behind) & (ds < agents.d_safe + cfg.corridor_lookahead_margin)
+        corridor = ((ds > agents.behind) & (ds < agents.ahead) & agents.valid
                     & (np.abs(agents.d - proj.lateral[idx]) < agents.lateral))
         gx, gy = agents.x - px, agents.y - py
-        nearest = np.argmin(np.where(corridor, gx * gx + gy * gy, np.inf), axis=0)  # (K,)
-        cols = np.arange(len(idx))
+        d2 = gx * gx + gy * gy
+        d2[~corridor] = np.inf
+        nearest = np.argmin(d2, axis=0)  # (K,)
+        cols = agents.columns
         dx, dy = px - agents.x[nearest, cols], py - agents.y[nearest, cols]
         return _SafetyTarget(dx=dx, dy=dy, dist=np.sqrt(np.maximum(dx * dx + dy * dy, 1e-18)),
-                             d_safe=agents.d_safe[nearest, 0], has=np.asarray(corridor.any(axis=0)))
+                             d_safe=agents.d_safe[nearest, 0], has=d2[nearest, cols] < np.inf)
 
 
 def _next(values: F) -> F:
-    return np.append(values[1:], 0.0)
+    """values of slot t + 1 at slot t, zero at the last slot."""
+    out = np.empty_like(values)
+    out[:-1] = values[1:]
+    out[-1] = 0.0
+    return out
 
 
 # ------------------------------------------------------------------ residual groups
