@@ -13,7 +13,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, TypeVar
+from functools import lru_cache
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -149,39 +150,78 @@ def _dense_products(ctx: TrajectoryContext, terms: list[_Term]) -> tuple[list[Te
 
 
 def _sparse_products(ctx: TrajectoryContext, terms: list[_Term]) -> tuple[list[Tensor], list[Tensor]]:
-    """:func:`_dense_products` from the non-zero Jacobian entries only."""
-    hess: dict[tuple[int, int], Tensor] = {}  # window columns (4 * block + variable), c1 <= c2
-    grad: dict[int, Tensor] = {}
-    for term in terms:
-        w2c = term.wc * term.w[..., None]
-        rows: dict[int, list[tuple[int, Tensor | float]]] = {}
-        for (row, block, var), value in term.entries.items():
-            rows.setdefault(row, []).append((4 * block + var, value))
-        unweighted: dict[tuple[int, int], Tensor | float] = {}
-        for row, items in rows.items():
-            for i, (c1, v1) in enumerate(items):
-                _accumulate(grad, c1, v1 * w2c[..., row])
-                for c2, v2 in items[i:]:
-                    key = (min(c1, c2), max(c1, c2))
-                    unweighted[key] = unweighted.get(key, 0.0) + v1 * v2
-        w2 = term.w * term.w
-        for key, value in unweighted.items():
-            _accumulate(hess, key, w2 * value)
-    zero = ctx.constant(0.0)
-    b, horizon = zero.shape
+    """:func:`_dense_products` from the non-zero Jacobian entries only.
 
-    def block_entries(j: int, l: int) -> list[Tensor]:
-        return [hess.get((4 * j + min(a, c), 4 * l + max(a, c)) if j == l else (4 * j + a, 4 * l + c), zero)
-                for a in range(4) for c in range(4)]
-
-    # stacked on a leading axis first (contiguous writes), then viewed as (B, T, 4, 4) blocks
-    blocks = torch.stack([e for j, l in _BLOCKS for e in block_entries(j, l)]).view(6, 4, 4, b, horizon)
-    grads = torch.stack([grad.get(c, zero) for c in range(12)]).view(3, 4, b, horizon)
+    All entries of all groups are stacked into one (E, B, T) tensor; the products of entries that
+    share a residual row, weighted by their group's w^2, are summed into the 78 distinct entries
+    of a symmetric 12x12 window by one ``index_add``, and the w^2 c-weighted entries into the 12
+    gradient columns by another. A handful of large operations instead of one per entry pair,
+    which at large batches is what forward and backward time is made of.
+    """
+    plan = _product_plan(tuple((t.rows, tuple(t.entries)) for t in terms), str(ctx.states.device))
+    b, horizon = ctx.constant(0.0).shape
+    values = torch.stack([v if isinstance(v, Tensor) else ctx.constant(v)
+                          for t in terms for v in t.entries.values()])  # (E, B, T)
+    w2c = torch.cat([(t.wc * t.w[..., None]).permute(2, 0, 1) for t in terms])  # (rows, B, T)
+    w2 = torch.stack([t.w * t.w for t in terms])  # (G, B, T)
+    grad = values.new_zeros(12, b, horizon).index_add_(0, plan.entry_column, values * w2c.index_select(0, plan.entry_row))
+    pairs = (values.index_select(0, plan.pair_first) * values.index_select(0, plan.pair_second)
+             * w2.index_select(0, plan.pair_group))
+    hess = values.new_zeros(_SYMMETRIC, b, horizon).index_add_(0, plan.pair_key, pairs)
+    # stacked on a leading axis (contiguous rows), then viewed as (B, T, 4, 4) blocks
+    blocks = hess.index_select(0, plan.block_key).view(6, 4, 4, b, horizon)
+    grads = grad.view(3, 4, b, horizon)
     return list(blocks.permute(0, 3, 4, 1, 2).unbind(0)), list(grads.permute(0, 2, 3, 1).unbind(0))
 
 
-K = TypeVar("K")
+# distinct entries (c1 <= c2) of a symmetric 12x12 window, numbered row by row
+_SYMMETRIC = 78
 
 
-def _accumulate(table: dict[K, Tensor], key: K, value: Tensor) -> None:
-    table[key] = table[key] + value if key in table else value
+def _symmetric_key(c1: int, c2: int) -> int:
+    lo, hi = min(c1, c2), max(c1, c2)
+    return lo * 12 - lo * (lo - 1) // 2 + hi - lo
+
+
+@dataclass(frozen=True)
+class _ProductPlan:
+    """Index maps of :func:`_sparse_products` for one structure of the groups' Jacobian entries."""
+
+    entry_row: Tensor  # (E,) residual row (over all groups) of each entry
+    entry_column: Tensor  # (E,) window column 4 * block + variable
+    pair_first: Tensor  # (P,) entries whose product is a term of A^T A
+    pair_second: Tensor
+    pair_group: Tensor  # (P,) the group of the pair (its weight)
+    pair_key: Tensor  # (P,) the symmetric window entry it adds to
+    block_key: Tensor  # (96,) the symmetric entry of each (block pair, a, c), blocks in ``_BLOCKS`` order
+
+
+@lru_cache(maxsize=64)
+def _product_plan(structure: tuple[tuple[int, tuple[tuple[int, int, int], ...]], ...], device: str) -> _ProductPlan:
+    """``structure``: per group, its row count and its entry keys (row, block, variable) in order."""
+    entry_row, entry_column = [], []
+    pair_first, pair_second, pair_group, pair_key = [], [], [], []
+    first_row = entry = 0
+    for group, (rows, keys) in enumerate(structure):
+        by_row: dict[int, list[tuple[int, int]]] = {}
+        for row, block, var in keys:
+            entry_row.append(first_row + row)
+            entry_column.append(4 * block + var)
+            by_row.setdefault(row, []).append((entry, 4 * block + var))
+            entry += 1
+        for items in by_row.values():
+            for i, (e1, c1) in enumerate(items):
+                for e2, c2 in items[i:]:
+                    pair_first.append(e1)
+                    pair_second.append(e2)
+                    pair_group.append(group)
+                    pair_key.append(_symmetric_key(c1, c2))
+        first_row += rows
+    block_key = [_symmetric_key(4 * j + a, 4 * l + c) for j, l in _BLOCKS for a in range(4) for c in range(4)]
+
+    def index(values: list[int]) -> Tensor:
+        return torch.tensor(values, dtype=torch.long, device=torch.device(device))
+
+    return _ProductPlan(entry_row=index(entry_row), entry_column=index(entry_column), pair_first=index(pair_first),
+                        pair_second=index(pair_second), pair_group=index(pair_group), pair_key=index(pair_key),
+                        block_key=index(block_key))
