@@ -87,8 +87,7 @@ class ReferenceLine:
     speed_limit: Tensor  # (B, P)
     present: Tensor  # (B,) bool
     # operands of :meth:`select`
-    point_sq: Tensor  # (B, 1, P) |r|^2, +inf at invalid points
-    points_m2t: Tensor  # (B, 2, P) -2 r^T
+    points_aug: Tensor  # (B, 3, P) rows -2 r^T and |r|^2 (+inf at invalid points)
     seg_search: Tensor  # (6, B, S): a (2), ab (2), 1/|ab|^2, 0 or +inf at invalid segments
 
     @staticmethod
@@ -128,8 +127,8 @@ class ReferenceLine:
         return ReferenceLine(
             segments=segments, seg_valid=valid,
             speed_limit=torch.where(point_valid & mask, limit, 0.0), present=present,
-            point_sq=torch.where(point_valid, (points * points).sum(-1), inf)[:, None],
-            points_m2t=-2.0 * points.mT,
+            points_aug=torch.cat([-2.0 * points.mT, torch.where(point_valid, (points * points).sum(-1), inf)[:, None]],
+                                 dim=1),
             seg_search=torch.cat([segments[..., :4], segments[..., _INV_LEN2, None],
                                   torch.where(valid, 0.0, inf)[..., None]], dim=-1).permute(2, 0, 1).contiguous(),
         )
@@ -139,7 +138,7 @@ class ReferenceLine:
         """Indices (B, M) of the valid segment and of the valid point nearest to points p (B, M, 2).
 
         The nearest point comes from one batched product over all points (|r|^2 - 2 p.r orders the
-        points like |p - r|^2). The nearest segment is searched exactly among the ``SEARCH_WINDOW``
+        points like |p - r|^2; invalid points have |r|^2 = +inf). The nearest segment is searched exactly among the ``SEARCH_WINDOW``
         segments around that point, which holds the globally nearest segment unless the polyline
         comes back within about two segment lengths of itself. A point beyond the shared end of
         two segments (the convex side of a vertex) is exactly as far from both, so the rule breaks
@@ -147,8 +146,8 @@ class ReferenceLine:
         squared distance, the lowest index. The choice is not differentiated.
         """
         b, m = p.shape[:2]
-        # |r|^2 - 2 p.r; bmm then an in-place add: baddbmm would first copy the broadcast |r|^2
-        near_sq = torch.bmm(p, self.points_m2t).add_(self.point_sq)
+        # [p, 1] @ [-2 r; |r|^2] = |r|^2 - 2 p.r in one product (fast.py ranks the points the same way)
+        near_sq = torch.bmm(torch.cat([p, p.new_ones(b, m, 1)], dim=2), self.points_aug)
         if near_sq.device.type == "cpu":  # numpy's argmin is about twice as fast (same first-index ties)
             point = torch.from_numpy(near_sq.numpy().argmin(axis=-1))
         else:
