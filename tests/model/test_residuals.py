@@ -301,7 +301,10 @@ def _replace(problem: RefinementProblem, **changes: Any) -> RefinementProblem:
         ("ref_mask", lambda p: torch.cat([torch.zeros_like(p.ref_mask[:, :1]), p.ref_mask[:, 1:]], 1)),
         ("ref_xy", lambda p: torch.where(torch.arange(p.ref_xy.shape[1])[None, :, None] == 3, math.nan, p.ref_xy)),
         ("agent_size", lambda p: -p.agent_size),
+        ("agent_size", lambda p: torch.full_like(p.agent_size, math.nan)),
         ("agent_xyh", lambda p: p.agent_xyh[:, :, :5]),
+        ("agent_xyh", lambda p: torch.where(p.agent_mask[..., None], math.inf, p.agent_xyh)),
+        ("ref_speed_limit", lambda p: torch.full_like(p.ref_speed_limit, -math.inf)),
     ],
 )
 def test_validate_names_the_bad_field(field: str, change: Callable[[RefinementProblem], Tensor]) -> None:
@@ -311,6 +314,17 @@ def test_validate_names_the_bad_field(field: str, change: Callable[[RefinementPr
         bad.validate()
     assert field.split("_")[0] in info.value.field
     assert info.value.path == "RefinementProblem"
+
+
+def test_validate_accepts_what_only_looks_suspicious() -> None:
+    """Non-finite values where the masks say invalid, and finite values whose sum overflows."""
+    problem = synthetic_problem(batch=2, horizon=10)
+    assert bool(problem.agent_mask.any()) and not bool(problem.agent_mask.all())
+    masked = _replace(problem, agent_xyh=torch.where(problem.agent_mask[..., None], problem.agent_xyh, math.nan))
+    masked.validate()
+    assert problem.ref_xy.dtype == torch.float64
+    huge = _replace(problem, ref_xy=torch.full_like(problem.ref_xy, 1e308))  # the sum overflows, no value does
+    huge.validate()
 
 
 def test_kinematics_cannot_be_switched_off() -> None:

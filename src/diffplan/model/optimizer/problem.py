@@ -106,7 +106,23 @@ class RefinementProblem:
                 raise DataError(_WHERE, name, getattr(self, name).dtype, "must be a bool tensor")
         self._validate_values()
 
+    def _values_look_valid(self) -> bool:
+        """One fused check of what :meth:`_validate_values` checks (it costs a few tensor operations
+        instead of a few dozen); the detailed checks run only when it fails, to name the culprit."""
+        mask, agent_mask = self.ref_mask, self.agent_mask
+        prefix = not bool((mask[:, 1:] & ~mask[:, :-1]).any()) if mask.shape[1] else True
+        # a sum is finite only if every summand is (inf - inf is NaN)
+        ref_sum = torch.where(mask, self.ref_xy.sum(-1) + self.ref_heading + self.ref_speed_limit, 0.0)
+        agent_sum = torch.where(agent_mask, self.agent_xyh.sum(-1), 0.0)
+        # finite and positive sizes of the agents that appear: min > 0 fails on NaN too
+        size = torch.where(agent_mask.any(-1)[..., None], self.agent_size, 1.0)
+        positive = bool(size.amin() > 0) if size.numel() else True
+        return prefix and positive and bool(torch.isfinite(ref_sum.sum() + agent_sum.sum() + size.sum()))
+
     def _validate_values(self) -> None:
+        if self._values_look_valid():
+            self._validate_sizes()
+            return
         mask = self.ref_mask
         if p := mask.shape[1]:
             # valid points must be a prefix: once False, never True again
@@ -122,6 +138,9 @@ class RefinementProblem:
         _check_finite("agent_size", sizes)
         if bool((sizes <= 0).any()):
             raise DataError(_WHERE, "agent_size", float(sizes.min()), "agent length and width must be positive")
+        self._validate_sizes()
+
+    def _validate_sizes(self) -> None:
         for name in ("ego_length", "ego_width", "wheelbase"):
             value = getattr(self, name)
             if isinstance(value, Tensor):

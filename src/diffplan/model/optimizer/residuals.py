@@ -138,9 +138,9 @@ class ReferenceLine:
         """Indices (B, M) of the valid segment and of the valid point nearest to points p (B, M, 2).
 
         The nearest point comes from one batched product over all points (|r|^2 - 2 p.r orders the
-        points like |p - r|^2; invalid points have |r|^2 = +inf). The nearest segment is searched exactly among the ``SEARCH_WINDOW``
-        segments around that point, which holds the globally nearest segment unless the polyline
-        comes back within about two segment lengths of itself. A point beyond the shared end of
+        points like |p - r|^2; invalid points have |r|^2 = +inf). The nearest segment is searched
+        exactly among the ``SEARCH_WINDOW`` segments around that point, which holds the globally
+        nearest segment unless the polyline comes back within about two segment lengths of itself. A point beyond the shared end of
         two segments (the convex side of a vertex) is exactly as far from both, so the rule breaks
         ties the same way everywhere: among segments within ``tie_tolerance`` of the nearest
         squared distance, the lowest index. The choice is not differentiated.
