@@ -140,10 +140,11 @@ class ReferenceLine:
         The nearest point comes from one batched product over all points (|r|^2 - 2 p.r orders the
         points like |p - r|^2; invalid points have |r|^2 = +inf). The nearest segment is searched
         exactly among the ``SEARCH_WINDOW`` segments around that point, which holds the globally
-        nearest segment unless the polyline comes back within about two segment lengths of itself. A point beyond the shared end of
-        two segments (the convex side of a vertex) is exactly as far from both, so the rule breaks
-        ties the same way everywhere: among segments within ``tie_tolerance`` of the nearest
-        squared distance, the lowest index. The choice is not differentiated.
+        nearest segment unless the polyline comes back within about two segment lengths of itself. A
+        point beyond the shared end of two segments (the convex side of a vertex) is exactly as far
+        from both, so the rule breaks ties the same way everywhere: among segments within
+        ``tie_tolerance`` of the nearest squared distance, the lowest index. The choice is not
+        differentiated.
         """
         b, m = p.shape[:2]
         # [p, 1] @ [-2 r; |r|^2] = |r|^2 - 2 p.r in one product (fast.py ranks the points the same way)
