@@ -10,9 +10,10 @@ wall-clock and as process CPU time (the latter is robust to other jobs on a shar
 "fwd" is the forward pass with autograd recording, "fwd+bwd" adds the backward of a loss on
 the solution (both timed within the same calls); ``b1_refine_ms`` is our batch-1 inference
 refinement (no autograd: the numpy float64 fast path of ``optimizer/fast.py``),
-``b1_refine_torch_ms`` the same refinement on the torch path. Our linear solve is LAPACK's
-banded Cholesky on the CPU (``linear_solver="auto"``); the inference table also times the torch
-block-banded and dense solves. BLAS runs on one thread (``OPENBLAS_NUM_THREADS`` defaults to 1
+``b1_refine_torch_ms`` the same refinement on the torch path. Our linear solve on the CPU
+(``linear_solver="auto"``) is the numba banded Cholesky that advances all scenes together
+(``optimizer/band_kernels.py``); the inference table also times LAPACK's banded Cholesky and the
+torch block-banded and dense solves. BLAS runs on one thread (``OPENBLAS_NUM_THREADS`` defaults to 1
 here, set before numpy loads). Solution and
 gradient differences are measured in float64 (in float32 the late LM steps are too badly
 conditioned, ~1e9, to compare trajectories to better than centimetres). The full run times
@@ -173,7 +174,7 @@ def main() -> None:
         p, w = subset(problem, b), weights[:b]
         nan = (float("nan"), float("nan"))
         times = {solver: inference_ms(p, w, dataclasses.replace(lm, linear_solver=solver), repeats, fast_path=False)
-                 if solver != "dense" or b <= 16 else nan for solver in ("lapack", "banded", "dense")}
+                 if solver != "dense" or b <= 16 else nan for solver in ("lanes", "lapack", "banded", "dense")}
         print(f"  B={b:4d}  " + "   ".join(f"{k} {v[0]:8.1f} / {v[1]:8.1f}" for k, v in times.items()))
         for solver, (wall, _) in times.items():
             raw[f"ours_b{b}_infer_{solver}_ms"] = wall

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,7 @@ from diffplan.model.optimizer import (
     TrajectoryRefiner,
     fast,
     solve_dense,
+    solve_lanes,
     solve_lapack,
 )
 from diffplan.model.optimizer.from_batch import (
@@ -32,7 +34,8 @@ from diffplan.model.optimizer.from_batch import (
     RefineStats,
     problem_from_batch,
 )
-from diffplan.model.optimizer.solver import LapackFactor
+from diffplan.model.optimizer.objective import Linearization
+from diffplan.model.optimizer.solver import LaneFactor, LapackFactor, damp, solve_damped_lanes
 from diffplan.model.planner_model import PlannerModel, PlannerOutput
 from diffplan.planning.interface import PlannerInitialization, PlannerInput, Trajectory
 from diffplan.planning.learned import LearnedPlanner
@@ -137,9 +140,9 @@ def test_problem_from_batch_takes_everything_from_the_batch_and_the_output() -> 
         problem_from_batch(batch, out, trajectory[:, :79], line)
 
 
-# ------------------------------------------------------------------ the LAPACK solve
+# ------------------------------------------------------------------ the CPU band solves (LAPACK, numba lanes)
 @pytest.mark.parametrize("horizon", [1, 2, 3, 80])
-def test_lapack_solve_equals_the_dense_solve_and_its_gradient(horizon: int) -> None:
+def test_band_solves_equal_the_dense_solve_and_its_gradient(horizon: int) -> None:
     band = random_band(3, horizon, seed=horizon)
     gen = torch.Generator().manual_seed(horizon)
     rhs = torch.randn(3, horizon, 4, generator=gen, dtype=F64)
@@ -147,7 +150,7 @@ def test_lapack_solve_equals_the_dense_solve_and_its_gradient(horizon: int) -> N
     dense = dense_from_band_by_hand(band)
     expected = torch.linalg.solve(dense, rhs.reshape(3, -1, 1)).reshape(3, horizon, 4)
     grads = []
-    for solve in (solve_lapack, solve_dense):
+    for solve in (solve_lapack, solve_lanes, solve_dense):
         b_, r_ = band.clone().requires_grad_(True), rhs.clone().requires_grad_(True)
         x = solve(b_, r_)
         assert torch.allclose(x, expected, rtol=1e-9, atol=1e-11)
@@ -156,16 +159,18 @@ def test_lapack_solve_equals_the_dense_solve_and_its_gradient(horizon: int) -> N
         g = b_.grad.clone()
         g[:, :, 0] = 0.5 * (g[:, :, 0] + g[:, :, 0].mT)  # diagonal blocks enter symmetrically
         grads.append((g, r_.grad))
-    assert torch.allclose(grads[0][0], grads[1][0], rtol=1e-9, atol=1e-11)
-    assert torch.allclose(grads[0][1], grads[1][1], rtol=1e-9, atol=1e-11)
+    for other in grads[1:]:
+        assert torch.allclose(grads[0][0], other[0], rtol=1e-9, atol=1e-11)
+        assert torch.allclose(grads[0][1], other[1], rtol=1e-9, atol=1e-11)
 
 
-def test_lapack_solve_gradcheck() -> None:
+@pytest.mark.parametrize("solve", [solve_lapack, solve_lanes], ids=["lapack", "lanes"])
+def test_band_solve_gradcheck(solve: Callable[[Tensor, Tensor], Tensor]) -> None:
     band0 = random_band(2, 4, seed=5)
 
     def f(diag_half: Tensor, off: Tensor, rhs: Tensor) -> Tensor:
         diag = diag_half + diag_half.mT  # a symmetric parametrisation of the diagonal blocks
-        return solve_lapack(torch.cat([diag[:, :, None], off], dim=2), rhs)
+        return solve(torch.cat([diag[:, :, None], off], dim=2), rhs)
 
     diag_half = (0.5 * band0[:, :, 0]).requires_grad_(True)
     off = band0[:, :, 1:].clone().requires_grad_(True)
@@ -173,15 +178,18 @@ def test_lapack_solve_gradcheck() -> None:
     assert torch.autograd.gradcheck(f, (diag_half, off, rhs))
 
 
-def test_lapack_solve_float32_and_an_indefinite_scene() -> None:
+@pytest.mark.parametrize(("solve", "factor_of"), [(solve_lapack, LapackFactor.of), (solve_lanes, LaneFactor.of)],
+                         ids=["lapack", "lanes"])
+def test_band_solve_float32_and_indefinite_scenes(solve: Callable[[Tensor, Tensor], Tensor],
+                                                  factor_of: Callable[[Tensor], Any]) -> None:
     band = random_band(3, 10, seed=8)
     rhs = torch.randn(3, 10, 4, generator=torch.Generator().manual_seed(9), dtype=F64)
-    x64 = solve_lapack(band, rhs)
-    x32 = solve_lapack(band.float(), rhs.float())
+    x64 = solve(band, rhs)
+    x32 = solve(band.float(), rhs.float())
     assert x32.dtype == torch.float32 and torch.allclose(x32.double(), x64, rtol=1e-4, atol=1e-5)
     bad = band.clone()
     bad[1] = -bad[1]  # negative definite: no Cholesky factor
-    factor = LapackFactor.of(bad)
+    factor = factor_of(bad)
     assert factor.failed == [1]
     x = factor.solve(rhs)
     assert not bool(x[1].any())  # no step for that scene
@@ -189,23 +197,53 @@ def test_lapack_solve_float32_and_an_indefinite_scene() -> None:
     # failures at both ends: the scenes factored before a failure are kept, the rest resumes after it
     band4 = random_band(4, 10, seed=10)
     rhs4 = torch.randn(4, 10, 4, generator=torch.Generator().manual_seed(11), dtype=F64)
-    good = solve_lapack(band4, rhs4)
+    good = solve(band4, rhs4)
     bad4 = band4.clone()
     bad4[[0, 3]] = -bad4[[0, 3]]
-    factor4 = LapackFactor.of(bad4)
+    factor4 = factor_of(bad4)
     assert factor4.failed == [0, 3]
     x4 = factor4.solve(rhs4)
     assert not bool(x4[[0, 3]].any())
     assert torch.allclose(x4[1:3], good[1:3], rtol=1e-9, atol=1e-11)
+    if factor_of is LaneFactor.of:  # LAPACK's dpbtf2 tests pivots with .LE. 0, which NaN passes
+        nan = band.clone()
+        nan[2, 4, 0, 1, 1] = math.nan  # a NaN pivot fails its scene only
+        factor_nan = factor_of(nan)
+        assert factor_nan.failed == [2]
+        assert torch.allclose(factor_nan.solve(rhs)[:2], x64[:2], rtol=1e-9, atol=1e-11)
     with pytest.raises(ValueError, match="CPU"):
-        LapackFactor.of(band.to("meta"))
+        factor_of(band.to("meta"))
 
 
-def test_lm_with_lapack_equals_lm_with_the_dense_solve() -> None:
+@pytest.mark.parametrize("ellipsoidal", [True, False])
+def test_damped_lanes_solve_equals_damp_then_dense_solve(ellipsoidal: bool) -> None:
+    band = random_band(3, 12, seed=12)
+    gen = torch.Generator().manual_seed(13)
+    rhs = torch.randn(3, 12, 4, generator=gen, dtype=F64)
+    probe = torch.randn(3, 12, 4, generator=gen, dtype=F64)
+    damping = torch.tensor([0.1, 2.0, 1e-3], dtype=F64)
+    outs = []
+    for fused in (True, False):
+        b_, r_ = band.clone().requires_grad_(True), rhs.clone().requires_grad_(True)
+        if fused:
+            x = solve_damped_lanes(b_, r_, damping, ellipsoidal, 1e-6)
+        else:
+            lin = Linearization(cost=torch.zeros(3, dtype=F64), hessian=b_, atb=r_)
+            x = solve_dense(damp(lin, damping, ellipsoidal, 1e-6), r_)
+        (x * probe).sum().backward()
+        assert b_.grad is not None and r_.grad is not None
+        g = b_.grad.clone()
+        g[:, :, 0] = 0.5 * (g[:, :, 0] + g[:, :, 0].mT)
+        outs.append((x.detach(), g, r_.grad))
+    for got, want in zip(*outs):
+        assert torch.allclose(got, want, rtol=1e-9, atol=1e-11)
+
+
+def test_lm_with_the_band_solves_equals_lm_with_the_dense_solve() -> None:
     problem = synthetic_problem(seed=6, batch=3)
     weights = torch.tensor([[1.0, 1.0, 1.0, 1.0, 0.3, 10.0, 3.0, 1.0, 1.0]], dtype=F64)
     results = {}
-    for solver in ("lapack", "dense", "auto"):
+    for solver in ("lanes", "lapack", "dense", "auto"):
         init = problem.init.clone().requires_grad_(True)
         w = weights.clone().requires_grad_(True)
         refiner = TrajectoryRefiner(lm_config=LMConfig(linear_solver=solver))
@@ -213,13 +251,14 @@ def test_lm_with_lapack_equals_lm_with_the_dense_solve() -> None:
         (out.trajectory * torch.linspace(-1, 1, 4, dtype=F64)).sum().backward()
         assert init.grad is not None and w.grad is not None
         results[solver] = (out.trajectory.detach(), init.grad, w.grad, out.iterations)
-    lapack, dense, auto = results["lapack"], results["dense"], results["auto"]
-    assert float((lapack[0] - problem.init).abs().max()) > 0.1
-    assert lapack[3] == dense[3]
-    assert float((lapack[0] - dense[0]).abs().max()) < 1e-9
-    for g_l, g_d in zip(lapack[1:3], dense[1:3]):
-        assert float((g_l - g_d).abs().max() / g_d.abs().max()) < 1e-8
-    assert all(torch.equal(a, b) for a, b in zip(auto[:3], lapack[:3]))  # "auto" is LAPACK on the CPU
+    dense = results["dense"]
+    assert float((dense[0] - problem.init).abs().max()) > 0.1
+    for band in (results["lanes"], results["lapack"]):
+        assert band[3] == dense[3]
+        assert float((band[0] - dense[0]).abs().max()) < 1e-9
+        for g_l, g_d in zip(band[1:3], dense[1:3]):
+            assert float((g_l - g_d).abs().max() / g_d.abs().max()) < 1e-8
+    assert all(torch.equal(a, b) for a, b in zip(results["auto"][:3], results["lanes"][:3]))  # "auto" on the CPU
 
 
 # ------------------------------------------------------------------ training through the optimizer

@@ -18,6 +18,7 @@ from diffplan.model.optimizer.solver import (
     levenberg_marquardt,
     solve_banded,
     solve_dense,
+    solve_lanes,
     solve_lapack,
 )
 from diffplan.model.optimizer.weights import (
@@ -55,5 +56,6 @@ __all__ = [
     "optimizer_cost",
     "solve_banded",
     "solve_dense",
+    "solve_lanes",
     "solve_lapack",
 ]

@@ -36,6 +36,7 @@ from torch import Tensor
 from torch.autograd.function import once_differentiable
 from torch.nn import functional
 
+from diffplan.model.optimizer.band_kernels import band_gradient, cholesky_lanes, gather_lanes, substitute_lanes
 from diffplan.model.optimizer.objective import Linearization, Objective
 
 _MIN_DAMPING = 1.0e-7
@@ -48,11 +49,13 @@ class LMConfig:
 
     ``damping_eps`` is the paper's "stability constant" 1e-6: Theseus's ``damping_eps`` added to
     the ellipsoidal damping diagonal. ``linear_solver`` picks the solve of the damped system:
-    ``"lapack"``, LAPACK's banded Cholesky (``dpbtrf``/``dpbtrs``, CPU only) on all scenes at
-    once; ``"banded"``, a block-tridiagonal Cholesky in torch ops (any device); ``"dense"``, a
-    dense Cholesky of the assembled matrix. ``"auto"`` takes LAPACK on the CPU and elsewhere the
-    dense solve for batches up to ``dense_max_batch``, the torch banded one above
-    (benchmarks/trajopt.py). All give the same answer up to rounding.
+    ``"lanes"``, a banded Cholesky compiled with numba that advances all scenes together
+    (:mod:`band_kernels`, CPU only); ``"lapack"``, LAPACK's banded Cholesky (``dpbtrf``/``dpbtrs``,
+    CPU only) on all scenes stacked into one band; ``"banded"``, a block-tridiagonal Cholesky in
+    torch ops (any device); ``"dense"``, a dense Cholesky of the assembled matrix. ``"auto"``
+    takes the lanes on the CPU and elsewhere the dense solve for batches up to
+    ``dense_max_batch``, the torch banded one above (benchmarks/trajopt.py). All give the same
+    answer up to rounding; the CPU solves run in float64 whatever the input dtype.
     """
 
     max_iterations: int = 5
@@ -67,7 +70,7 @@ class LMConfig:
     up_damping_ratio: float = 11.0
     down_damping_ratio: float = 9.0
     max_all_reject_attempts: int = 3
-    linear_solver: Literal["auto", "lapack", "banded", "dense"] = "auto"
+    linear_solver: Literal["auto", "lanes", "lapack", "banded", "dense"] = "auto"
     dense_max_batch: int = 4
     steps_per_block: int = 2
 
@@ -251,9 +254,14 @@ def band_to_lapack(band: Tensor) -> NDArray[np.float64]:
     The result is a fresh array (the factorisation may overwrite it).
     """
     b, horizon = band.shape[:2]
+    return _gather_band(band).to(torch.float64).numpy().reshape(b, 4 * horizon, BAND_ROWS)
+
+
+def _gather_band(band: Tensor) -> Tensor:
+    """(B, T, 3, 4, 4) -> (B, 4T * 12): the band entries in LAPACK's storage order (same dtype)."""
+    b, horizon = band.shape[:2]
     flat = torch.cat([band.detach().reshape(b, -1), band.new_zeros(b, 1)], dim=1)
-    picked = flat.index_select(1, _lapack_plan(horizon)).to(torch.float64)
-    return picked.numpy().reshape(b, 4 * horizon, BAND_ROWS)
+    return flat.index_select(1, _lapack_plan(horizon))
 
 
 class LapackFactor:
@@ -309,6 +317,96 @@ class LapackFactor:
         return LapackFactor(band_to_lapack(band))
 
 
+class LaneFactor:
+    """Banded Cholesky of a batch of SPD band matrices, all scenes advancing together (numba).
+
+    The band is held "scene last" (:mod:`band_kernels`), so each step of the column recursion is
+    one vectorised loop over the scenes; ``damping`` (B,) is added to the diagonal on the way in
+    (see :func:`damp`). A scene that is not positive definite (only possible with non-finite or
+    indefinite input) solves to zero: no step.
+    """
+
+    def __init__(self, band: Tensor, damping: Tensor | None = None, ellipsoidal: bool = False,
+                 eps: float = 0.0) -> None:
+        if band.device.type != "cpu":
+            raise ValueError("the lanes solve runs on CPU tensors only")
+        b, horizon = band.shape[:2]
+        lam = np.zeros(b) if damping is None else damping.detach().to(torch.float64).expand(b).numpy()
+        columns = torch.empty((horizon * 48, b), dtype=torch.float64)
+        columns.copy_(band.detach().reshape(b, -1).T)  # transposed and widened in one pass
+        self.lanes = gather_lanes(columns.numpy(), _lanes_plan(horizon), BAND_ROWS, np.ascontiguousarray(lam),
+                                  ellipsoidal, eps if ellipsoidal else 0.0)
+        failed = cholesky_lanes(self.lanes)
+        self.failed: list[int] = np.flatnonzero(failed).tolist()
+        self.shape = (b, 4 * horizon)
+
+    def solve_columns(self, rhs: Tensor) -> NDArray[np.float64]:
+        """x (4T, B) float64 with H x = rhs (B, T, 4); zero for the failed scenes."""
+        b, n = self.shape
+        columns = torch.empty((n, b), dtype=torch.float64)
+        columns.copy_(rhs.detach().reshape(b, n).T)
+        x = substitute_lanes(self.lanes, columns.numpy())
+        if self.failed:
+            x[:, self.failed] = 0.0
+        return x
+
+    def solve(self, rhs: Tensor) -> Tensor:
+        """x (B, T, 4) with H x = rhs (B, T, 4), in the dtype of ``rhs``."""
+        return torch.from_numpy(self.solve_columns(rhs)).T.to(dtype=rhs.dtype).reshape(rhs.shape)
+
+    @staticmethod
+    def of(band: Tensor, steps: int = 0) -> LaneFactor:
+        return LaneFactor(band)
+
+
+@lru_cache(maxsize=16)
+def _lanes_plan(horizon: int) -> NDArray[np.int64]:
+    """:func:`_lapack_plan` with -1 (instead of the appended zero) where a band entry is zero."""
+    plan = _lapack_plan(horizon).numpy().copy()
+    plan[plan == horizon * 48] = -1
+    plan.flags.writeable = False
+    return plan
+
+
+class _DampedLaneSolve(torch.autograd.Function):
+    """x = (A^T A + D)^-1 A^T b by :class:`LaneFactor`, differentiable w.r.t. the band of A^T A and
+    the right-hand side (the damping carries no gradient).
+
+    The backward is :class:`_SPDBandSolve`'s, computed by :func:`band_kernels.band_gradient` from
+    the float64 solution; ellipsoidal damping scales the band's diagonal by 1 + lambda, so its
+    entries' gradients are scaled by the same factor.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, hessian: Tensor, rhs: Tensor, damping: Tensor, ellipsoidal: bool,
+                eps: float) -> Tensor:
+        factor = LaneFactor(hessian, damping, ellipsoidal, eps)
+        x = factor.solve_columns(rhs)
+        ctx.factor, ctx.x, ctx.ellipsoidal = factor, x, ellipsoidal
+        ctx.save_for_backward(damping)
+        return torch.from_numpy(x).T.to(dtype=rhs.dtype).reshape(rhs.shape)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, grad_x: Tensor) -> tuple[Tensor, Tensor, None, None, None]:
+        (damping,) = ctx.saved_tensors
+        g = ctx.factor.solve_columns(grad_x)
+        b, n = ctx.factor.shape
+        grad_band = np.empty((b, n // 4, 3, 4, 4), dtype=torch.empty(0, dtype=grad_x.dtype).numpy().dtype)
+        band_gradient(g, ctx.x, grad_band)
+        grad_hessian = torch.from_numpy(grad_band)
+        if ctx.ellipsoidal:
+            grad_hessian[:, :, 0].diagonal(dim1=-2, dim2=-1).mul_((1.0 + damping).to(grad_x.dtype).view(-1, 1, 1))
+        grad_rhs = torch.from_numpy(g).T.to(dtype=grad_x.dtype).reshape(grad_x.shape)
+        return grad_hessian, grad_rhs, None, None, None
+
+
+def solve_damped_lanes(hessian: Tensor, rhs: Tensor, damping: Tensor, ellipsoidal: bool, eps: float) -> Tensor:
+    """(damp(hessian) x = rhs) by :class:`LaneFactor` (CPU, differentiable); see :func:`damp`."""
+    out: Tensor = _DampedLaneSolve.apply(hessian, rhs, damping.detach(), ellipsoidal, eps)
+    return out
+
+
 # the gradient factor of the band blocks d = 0, 1, 2 (see :class:`_SPDBandSolve`)
 _BLOCK_SCALE = torch.tensor([-0.5, -1.0, -1.0]).view(3, 1, 1)
 
@@ -329,9 +427,9 @@ class _SPDBandSolve(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx: Any, band: Tensor, rhs: Tensor, steps: int) -> Tensor:
-        # steps = 0: LAPACK's banded Cholesky; otherwise the torch block Cholesky
-        factor = LapackFactor.of(band.detach()) if steps == 0 else _Factor.of(band.detach(), steps)
+    def forward(ctx: Any, band: Tensor, rhs: Tensor, method: str, steps: int) -> Tensor:
+        # "lapack" (LAPACK's band solve) or the torch block Cholesky with ``steps`` per block
+        factor = LapackFactor.of(band.detach()) if method == "lapack" else _Factor.of(band.detach(), steps)
         x = factor.solve(rhs.detach())
         ctx.factor = factor
         ctx.save_for_backward(x)
@@ -339,7 +437,7 @@ class _SPDBandSolve(torch.autograd.Function):
 
     @staticmethod
     @once_differentiable
-    def backward(ctx: Any, grad_x: Tensor) -> tuple[Tensor, Tensor, None]:
+    def backward(ctx: Any, grad_x: Tensor) -> tuple[Tensor, Tensor, None, None]:
         (x,) = ctx.saved_tensors
         g = ctx.factor.solve(grad_x)
         # block (i, d) pairs step i with step i + d: -(g_i x_{i+d}^T + x_i g_{i+d}^T), halved for d = 0
@@ -347,7 +445,7 @@ class _SPDBandSolve(torch.autograd.Function):
         grad_band = torch.addcmul(g[:, :, None, :, None] * x_ahead[:, :, :, None, :],
                                   x[:, :, None, :, None], g_ahead[:, :, :, None, :])
         grad_band *= _BLOCK_SCALE.to(grad_band)
-        return grad_band, g, None
+        return grad_band, g, None, None
 
 
 def solve_banded(band: Tensor, rhs: Tensor, steps_per_block: int = 2) -> Tensor:
@@ -362,13 +460,13 @@ def solve_banded(band: Tensor, rhs: Tensor, steps_per_block: int = 2) -> Tensor:
     """
     if steps_per_block < 2:
         raise ValueError("steps_per_block must be >= 2 for a band of two steps")
-    out: Tensor = _SPDBandSolve.apply(band, rhs, steps_per_block)
+    out: Tensor = _SPDBandSolve.apply(band, rhs, "blocks", steps_per_block)
     return out
 
 
 def solve_dense(band: Tensor, rhs: Tensor) -> Tensor:
     """The same system by one dense Cholesky of the assembled (B, 4T, 4T) matrix (differentiable)."""
-    out: Tensor = _SPDBandSolve.apply(band, rhs, band.shape[1])
+    out: Tensor = _SPDBandSolve.apply(band, rhs, "blocks", band.shape[1])
     return out
 
 
@@ -377,20 +475,33 @@ def solve_lapack(band: Tensor, rhs: Tensor) -> Tensor:
 
     Computed in float64 whatever the input dtype; the result has the dtype of ``rhs``.
     """
-    out: Tensor = _SPDBandSolve.apply(band, rhs, 0)
+    out: Tensor = _SPDBandSolve.apply(band, rhs, "lapack", 0)
     return out
 
 
-def _solve(band: Tensor, rhs: Tensor, config: LMConfig) -> Tensor:
-    method = config.linear_solver
-    if method == "auto":
-        if band.device.type == "cpu":
-            method = "lapack"
-        else:
-            method = "dense" if band.shape[0] <= config.dense_max_batch else "banded"
+def solve_lanes(band: Tensor, rhs: Tensor) -> Tensor:
+    """The same system by the numba banded Cholesky of :mod:`band_kernels`, all scenes together
+    (CPU, differentiable). Computed in float64; the result has the dtype of ``rhs``."""
+    return solve_damped_lanes(band, rhs, band.new_zeros(band.shape[0]), False, 0.0)
+
+
+def _method(config: LMConfig, batch: int, device: torch.device) -> str:
+    if config.linear_solver != "auto":
+        return config.linear_solver
+    if device.type == "cpu":
+        return "lanes"
+    return "dense" if batch <= config.dense_max_batch else "banded"
+
+
+def _damped_step(lin: Linearization, damping: Tensor, config: LMConfig) -> Tensor:
+    """The solution of the damped normal equations at ``lin`` (before the step size)."""
+    method = _method(config, lin.hessian.shape[0], lin.hessian.device)
+    if method == "lanes":
+        return solve_damped_lanes(lin.hessian, lin.atb, damping, config.ellipsoidal_damping, config.damping_eps)
+    damped = damp(lin, damping, config.ellipsoidal_damping, config.damping_eps)
     if method == "lapack":
-        return solve_lapack(band, rhs)
-    return solve_dense(band, rhs) if method == "dense" else solve_banded(band, rhs, config.steps_per_block)
+        return solve_lapack(damped, lin.atb)
+    return solve_dense(damped, lin.atb) if method == "dense" else solve_banded(damped, lin.atb, config.steps_per_block)
 
 
 @torch.no_grad()
@@ -436,9 +547,8 @@ def levenberg_marquardt(objective: Objective, init: Tensor, config: LMConfig,
     u = init
     solves = it = attempts = 0
     while it < config.max_iterations and not bool(frozen.all()):
-        damped = damp(lin, damping if config.adaptive_damping else config.damping, config.ellipsoidal_damping,
-                      config.damping_eps)
-        step = _solve(damped, lin.atb, config) * config.step_size
+        lam = damping if config.adaptive_damping else torch.full_like(damping, config.damping)
+        step = _damped_step(lin, lam, config) * config.step_size
         trial = torch.where(converged[:, None, None], u, u + step)
         # after the last counted iteration no linearisation is needed, only the trial's cost
         trial_lin = objective.linearize(trial) if it + 1 < config.max_iterations else None
