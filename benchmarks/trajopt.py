@@ -9,7 +9,7 @@ Timings are float32, median of a few repeats after one warm-up, on one machine i
 wall-clock and as process CPU time (the latter is robust to other jobs on a shared machine):
 "fwd" is the forward pass with autograd recording, "fwd+bwd" adds the backward of a loss on
 the solution (both timed within the same calls); ``b1_refine_ms`` is our batch-1 inference
-refinement (no autograd: the numpy float64 fast path of ``optimizer/fast.py``),
+refinement (no autograd: the float64 fast path of ``optimizer/fast.py``, numba kernels),
 ``b1_refine_torch_ms`` the same refinement on the torch path. Our linear solve on the CPU
 (``linear_solver="auto"``) is the numba banded Cholesky that advances all scenes together
 (``optimizer/band_kernels.py``); the inference table also times LAPACK's banded Cholesky and the

@@ -1,4 +1,4 @@
-"""The batch-1 numpy fast path (``optimizer/fast.py``) against the torch LM path, in float64.
+"""The batch-1 fast path (``optimizer/fast.py``, numba kernels) against the torch LM path, in float64.
 
 The torch path (``TrajectoryRefiner(fast_path=False)``) is itself checked against Theseus
 (test_theseus_agreement.py); here every refinement is run both ways on the same batch-1 problem

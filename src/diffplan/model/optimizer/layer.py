@@ -46,7 +46,7 @@ class TrajectoryRefiner(nn.Module):
     ``num_calls``, ``num_scenes`` and ``num_fallbacks`` count forward calls, scenes and fallbacks.
 
     With ``fast_path`` (default) a single CPU scene refined without autograd (inference) is
-    solved by :mod:`fast` in numpy float64: the same numbers, about ten times sooner.
+    solved by :mod:`fast` (compiled float64 kernels): the same numbers, about twenty times sooner.
     """
 
     def __init__(self, residual_config: ResidualConfig | None = None, lm_config: LMConfig | None = None,
