@@ -53,6 +53,7 @@ def select(px: F, py: F, points_aug: F, table: F, window: int, tie: float) -> tu
             if value < best:
                 best, arg = value, q
         point[i] = arg
+        seg[i] = min(max(arg - before, 0), s_count - 1)  # when nothing compares (NaN), as torch's argmax does
         nearest = np.inf
         for w in range(window):
             s = min(max(arg - before + w, 0), s_count - 1)
