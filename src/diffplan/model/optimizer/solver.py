@@ -392,9 +392,11 @@ class _DampedLaneSolve(torch.autograd.Function):
         (damping,) = ctx.saved_tensors
         g = ctx.factor.solve_columns(grad_x)
         b, n = ctx.factor.shape
-        grad_band = np.empty((b, n // 4, 3, 4, 4), dtype=torch.empty(0, dtype=grad_x.dtype).numpy().dtype)
+        # written in the gradient's dtype where numpy has it (float32, float64), else cast after
+        native = grad_x.dtype in (torch.float32, torch.float64)
+        grad_band = np.empty((b, n // 4, 3, 4, 4), dtype=np.float32 if grad_x.dtype == torch.float32 else np.float64)
         band_gradient(g, ctx.x, grad_band)
-        grad_hessian = torch.from_numpy(grad_band)
+        grad_hessian = torch.from_numpy(grad_band) if native else torch.from_numpy(grad_band).to(grad_x.dtype)
         if ctx.ellipsoidal:
             grad_hessian[:, :, 0].diagonal(dim1=-2, dim2=-1).mul_((1.0 + damping).to(grad_x.dtype).view(-1, 1, 1))
         grad_rhs = torch.from_numpy(g).T.to(dtype=grad_x.dtype).reshape(grad_x.shape)
