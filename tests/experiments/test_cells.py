@@ -10,9 +10,9 @@ from diffplan.experiments.cells import FULL, QUICK, TABLES, Cell, DataOptions, t
 from diffplan.experiments.store import digest
 from diffplan.model.semantics.scheduler import SCHEDULES
 
-# the paper's row labels per table, in its order (paper.tex tables)
+# the paper's row labels per table, in its order (paper.tex tables); M1+Opt is ours (no paper number)
 PAPER_ROWS = {
-    "components": ["M0", "M1", "M2", "M3*", "M3"],
+    "components": ["M0", "M1", "M1+Opt", "M2", "M3*", "M3"],
     "residuals": ["R0", "R1", "R2", "R3"],
     "schedules": ["every-step", "fixed-3", "fixed-9", "fixed-29", "adaptive"],
     "scheduler": ["adaptive", "adaptive-low", "adaptive-high", "without-ttc", "without-conflicts",
@@ -54,6 +54,10 @@ def test_the_component_ladder_switches_one_thing_per_step() -> None:
     # each step adds exactly what its row says
     assert {k for k in o["M2"] if o["M2"][k] != o["M1"].get(k)} == {"refine", "refine_categories"}
     assert {k for k in o["M3"] if o["M3"][k] != o["M2"].get(k)} == {"semantic_dim", "semantic_gate"}
+    # M1+Opt: M1's very models (the same model spec), refined at inference only
+    assert m["M1+Opt"].model_spec() == m["M1"].model_spec()
+    assert dict(m["M1+Opt"].options) == {"refine": "true"} and dict(m["M1"].options) == {}
+    assert m["M1+Opt"].spec("reactive") != m["M1"].spec("reactive")
 
 
 def test_identical_computations_share_a_spec_across_tables() -> None:
@@ -93,7 +97,7 @@ def test_schedule_variants_are_the_schedulers_own() -> None:
 
 
 def test_paper_numbers_match_spec_section_12() -> None:
-    comp = {r.variant: r.paper["reactive"][0] for r in TABLES["components"].rows}
+    comp = {r.variant: r.paper["reactive"][0] for r in TABLES["components"].rows if r.paper}
     assert comp == {"M0": 60.43, "M1": 65.60, "M2": 75.19, "M3*": 76.45, "M3": 78.29}
     sched = {r.variant: r.paper["reactive"] for r in TABLES["schedules"].rows}
     assert sched == {"every-step": (80.46, 477), "fixed-3": (79.61, 237), "fixed-9": (76.74, 155),

@@ -39,15 +39,15 @@ def outcomes(cells: list[Cell], score: dict[tuple[str, int | None], float]) -> l
 
 def test_components_table_in_paper_layout(tmp_path: Path) -> None:
     cells = table_cells("components", 3)
-    scores = {(c.variant, c.seed): 50.0 + 10 * ["M0", "M1", "M2", "M3*", "M3"].index(c.variant) + 2 * (c.seed or 0)
-              for c in cells}
+    order = ["M0", "M1", "M1+Opt", "M2", "M3*", "M3"]
+    scores = {(c.variant, c.seed): 50.0 + 10 * order.index(c.variant) + 2 * (c.seed or 0) for c in cells}
     md = write_table(TABLES["components"], outcomes(cells, scores), tmp_path,
                      {"profile": "full", "seeds": 3, "machine": MACHINE}).read_text()
     assert md.index("non-reactive (CLS-NR)") < md.index("reactive (CLS-R)")
     assert "test cpu, 2 cores" in md
     md = md[md.index("reactive (CLS-R)"):]  # the paper's half
     lines = [ln for ln in md.splitlines() if ln.startswith("| M") and not ln.startswith("| Model")]
-    assert [ln.split("|")[1].strip() for ln in lines] == ["M0", "M1", "M2", "M3*", "M3"]
+    assert [ln.split("|")[1].strip() for ln in lines] == order
     m0 = [c.strip() for c in lines[0].split("|")[1:-1]]
     # seeds 0, 1, 2 -> 50, 52, 54: mean 52, sample std 2; metric columns +10; paper 60.43
     assert m0 == ["M0", "IL Planner", "52.00 ± 2.00", *["62.0 ± 2.0"] * 7, "3", "60.43"]
@@ -57,7 +57,9 @@ def test_components_table_in_paper_layout(tmp_path: Path) -> None:
                                                            "paper Score"]
     data = json.loads((tmp_path / "components.json").read_text())
     m3 = next(r for r in data["rows"] if r["variant"] == "M3" and r["mode"] == "reactive")
-    assert m3["score"]["per_seed"] == [90.0, 92.0, 94.0] and m3["paper"]["score"] == 78.29
+    assert m3["score"]["per_seed"] == [100.0, 102.0, 104.0] and m3["paper"]["score"] == 78.29
+    ours = next(ln for ln in lines if ln.startswith("| M1+Opt"))
+    assert ours.split("|")[-2].strip() == "-"  # no paper number
 
 
 def test_baselines_have_one_table_per_mode_and_runtime_tables_have_ms(tmp_path: Path) -> None:

@@ -153,6 +153,8 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
     TableDef("components", "Ablation: components (paper: effects of each component, CLS-R)", MODES, "metrics", (
         Row("M0", "IL Planner", _p(r=60.43)),
         Row("M1", "M0 + Data Aug.", _p(r=65.60)),
+        # ours, not in the paper: M1's models with the refinement at inference only
+        Row("M1+Opt", "M1 + Diff. Opt. at inference only (not trained through it)"),
         Row("M2", "M1 + Diff. Opt.", _p(r=75.19)),
         Row("M3*", "M2 + AsyncLLM w/o adaptive gate", _p(r=76.45)),
         Row("M3", "M2 + AsyncLLM (Ours)", _p(r=78.29)),
@@ -197,14 +199,18 @@ RADII = (15.0, 25.0, 50.0, 75.0, 100.0)
 
 def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple[str, ...], *,
              augment: str = "interaction", radius: float = 50.0, refine: bool = False, categories: str = "R0",
-             llm: bool = False, gate: bool = True, schedule: str = "adaptive") -> Cell:
-    """A learned-planner cell: the M0..M3 ladder and its ablations are switches of this one recipe."""
+             llm: bool = False, gate: bool = True, schedule: str = "adaptive", infer_refine: bool = False) -> Cell:
+    """A learned-planner cell: the M0..M3 ladder and its ablations are switches of this one recipe.
+
+    ``refine`` trains through the optimizer (and so refines at inference); ``infer_refine`` only
+    refines at inference, with a model trained without it.
+    """
     data = DataOptions(augment=augment, radius=radius, seed=seed if augment == "random" else 0,
                        sample_every=profile.sample_every)
     train: dict[str, Any] = dict(profile.train)
     if refine:
         train.update(refine=True, refine_categories=categories)
-    options: dict[str, str] = {}
+    options: dict[str, str] = {"refine": "true"} if infer_refine else {}
     llm_options = None
     if llm:
         from diffplan.model.semantics.encoder import FEATURE_DIM
@@ -231,7 +237,8 @@ def _row_cells(table: TableDef, row: Row, seeds: tuple[int, ...], profile: Profi
             cell = (_learned(t, v, s, profile, modes, augment="none") if v == "IL w/o refine"
                     else _learned(t, v, s, profile, modes, refine=True, llm=True))
         elif t == "components":
-            ladder: dict[str, dict[str, Any]] = {"M0": {"augment": "none"}, "M1": {}, "M2": {"refine": True},
+            ladder: dict[str, dict[str, Any]] = {"M0": {"augment": "none"}, "M1": {},
+                                                 "M1+Opt": {"infer_refine": True}, "M2": {"refine": True},
                                                  "M3*": {"refine": True, "llm": True, "gate": False},
                                                  "M3": {"refine": True, "llm": True}}
             kwargs = ladder[v]
