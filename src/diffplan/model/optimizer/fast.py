@@ -36,6 +36,9 @@ I = NDArray[np.intp]
 # the tie tolerance of ``residuals.tie_tolerance`` in float64
 _TIE = 1e3 * float(np.finfo(np.float64).eps)
 
+if kernels.GROUP_ORDER != GROUP_NAMES:  # the kernels address groups by position
+    raise ImportError(f"fast_kernels.GROUP_ORDER {kernels.GROUP_ORDER} is not residuals.GROUP_NAMES {GROUP_NAMES}")
+
 _NEEDS_REFERENCE = frozenset({"speed", "lane_position", "lane_heading", "safety"})
 _ROWS = {"lane_position": 2, "kinematics": 2}
 
@@ -110,8 +113,7 @@ class _Scene:
         self.line = _Line(_np(problem.ref_xy), problem.ref_mask[0].cpu().numpy(), _np(problem.ref_heading),
                           _np(problem.ref_speed_limit))
         self.layout = layout = _layout(names, config, horizon)
-        self.params = np.array([config.dt, config.acc_max, config.acc_min, config.jerk_max, config.l1_coeff,
-                                config.max_steer, config.min_curvature_speed, float(problem.wheelbase), _TIE])
+        self.params = _params(config, float(problem.wheelbase))
         self._agents(problem, config, _scalar(problem.ego_length), _scalar(problem.ego_width))
         present = np.where(layout.needs_reference, float(self.line.present), 1.0)
         self.row_weight = layout.row_valid * (np.asarray(weights) * present)[layout.row_group]
@@ -186,6 +188,17 @@ def _layout(names: tuple[str, ...], config: ResidualConfig, horizon: int) -> _La
                   last_invalid):
         array.flags.writeable = False  # shared by every scene of this layout
     return layout
+
+
+def _params(config: ResidualConfig, wheelbase: float) -> F:
+    """The scalar operands of the kernels, at the positions ``fast_kernels`` names."""
+    params = np.empty(9)
+    params[kernels.DT], params[kernels.ACC_MAX], params[kernels.ACC_MIN] = config.dt, config.acc_max, config.acc_min
+    params[kernels.JERK_MAX], params[kernels.L1], params[kernels.MAX_STEER] = (config.jerk_max, config.l1_coeff,
+                                                                               config.max_steer)
+    params[kernels.MIN_SPEED], params[kernels.WHEELBASE], params[kernels.TIE] = (config.min_curvature_speed,
+                                                                                 wheelbase, _TIE)
+    return params
 
 
 def _np(tensor: Tensor) -> F:

@@ -22,7 +22,9 @@ I = NDArray[np.int64]
 
 # columns of the reference-line table
 AX, AY, ABX, ABY, INV, PEN, LO, HI, TX, TY, S0, LEN, HEADING = range(13)
-# group order of residuals.GROUP_NAMES
+# group order of residuals.GROUP_NAMES (checked by fast.py)
+GROUP_ORDER = ("speed", "lane_position", "lane_heading", "acceleration", "jerk", "safety", "kinematics", "steering",
+               "steering_rate")
 SPEED, LANE_POSITION, LANE_HEADING, ACCELERATION, JERK, SAFETY, KINEMATICS, STEERING, STEERING_RATE = range(9)
 # entries of ``params``
 DT, ACC_MAX, ACC_MIN, JERK_MAX, L1, MAX_STEER, MIN_SPEED, WHEELBASE, TIE = range(9)
