@@ -178,7 +178,7 @@ def test_band_solve_gradcheck(solve: Callable[[Tensor, Tensor], Tensor]) -> None
     assert torch.autograd.gradcheck(f, (diag_half, off, rhs))
 
 
-@pytest.mark.parametrize(("solve", "factor_of"), [(solve_lapack, LapackFactor.of), (solve_lanes, LaneFactor.of)],
+@pytest.mark.parametrize(("solve", "factor_of"), [(solve_lapack, LapackFactor.of), (solve_lanes, LaneFactor)],
                          ids=["lapack", "lanes"])
 def test_band_solve_float32_and_indefinite_scenes(solve: Callable[[Tensor, Tensor], Tensor],
                                                   factor_of: Callable[[Tensor], Any]) -> None:
@@ -205,7 +205,7 @@ def test_band_solve_float32_and_indefinite_scenes(solve: Callable[[Tensor, Tenso
     x4 = factor4.solve(rhs4)
     assert not bool(x4[[0, 3]].any())
     assert torch.allclose(x4[1:3], good[1:3], rtol=1e-9, atol=1e-11)
-    if factor_of is LaneFactor.of:  # LAPACK's dpbtf2 tests pivots with .LE. 0, which NaN passes
+    if factor_of is LaneFactor:  # LAPACK's dpbtf2 tests pivots with .LE. 0, which NaN passes
         nan = band.clone()
         nan[2, 4, 0, 1, 1] = math.nan  # a NaN pivot fails its scene only
         factor_nan = factor_of(nan)

@@ -254,14 +254,9 @@ def band_to_lapack(band: Tensor) -> NDArray[np.float64]:
     The result is a fresh array (the factorisation may overwrite it).
     """
     b, horizon = band.shape[:2]
-    return _gather_band(band).to(torch.float64).numpy().reshape(b, 4 * horizon, BAND_ROWS)
-
-
-def _gather_band(band: Tensor) -> Tensor:
-    """(B, T, 3, 4, 4) -> (B, 4T * 12): the band entries in LAPACK's storage order (same dtype)."""
-    b, horizon = band.shape[:2]
     flat = torch.cat([band.detach().reshape(b, -1), band.new_zeros(b, 1)], dim=1)
-    return flat.index_select(1, _lapack_plan(horizon))
+    picked = flat.index_select(1, _lapack_plan(horizon)).to(torch.float64)
+    return picked.numpy().reshape(b, 4 * horizon, BAND_ROWS)
 
 
 class LapackFactor:
@@ -311,7 +306,7 @@ class LapackFactor:
         return torch.from_numpy(x).to(dtype=rhs.dtype, device=rhs.device).view(rhs.shape)
 
     @staticmethod
-    def of(band: Tensor, steps: int = 0) -> LapackFactor:
+    def of(band: Tensor) -> LapackFactor:
         if band.device.type != "cpu":
             raise ValueError("the LAPACK solve runs on CPU tensors only")
         return LapackFactor(band_to_lapack(band))
@@ -335,7 +330,7 @@ class LaneFactor:
         columns = torch.empty((horizon * 48, b), dtype=torch.float64)
         columns.copy_(band.detach().reshape(b, -1).T)  # transposed and widened in one pass
         self.lanes = gather_lanes(columns.numpy(), _lanes_plan(horizon), BAND_ROWS, np.ascontiguousarray(lam),
-                                  ellipsoidal, eps if ellipsoidal else 0.0)
+                                  ellipsoidal, eps)
         failed = cholesky_lanes(self.lanes)
         self.failed: list[int] = np.flatnonzero(failed).tolist()
         self.shape = (b, 4 * horizon)
@@ -353,10 +348,6 @@ class LaneFactor:
     def solve(self, rhs: Tensor) -> Tensor:
         """x (B, T, 4) with H x = rhs (B, T, 4), in the dtype of ``rhs``."""
         return torch.from_numpy(self.solve_columns(rhs)).T.to(dtype=rhs.dtype).reshape(rhs.shape)
-
-    @staticmethod
-    def of(band: Tensor, steps: int = 0) -> LaneFactor:
-        return LaneFactor(band)
 
 
 @lru_cache(maxsize=16)
