@@ -85,14 +85,15 @@ def test_route_trajectory_and_feature_round_trip() -> None:
     assert (r.ref, r.route, r.vehicle, r.status) == (ref, ("L0_0", "L0_1"), veh, m.RouteStatus.RUNNING)
     assert np.array_equal(r.goal, [1.5, -2.0, 0.25])
     poses = np.cumsum(np.full((80, 3), 0.1), axis=0)
-    traj = Trajectory(poses=poses, speeds=np.linspace(10, 2, 80))
+    traj = Trajectory(poses=poses, speeds=np.linspace(10, 2, 80), start_pose=np.array([0.1, -0.2, 1 / 3]))
     t = m.decode_trajectory(wire(m.encode_trajectory(meta(), 2, "road", 17, 0.0123, "idm", traj)), TOPIC, LIMITS)
     assert (t.input_iteration, t.compute_s, t.planner) == (17, 0.0123, "idm")
     assert np.array_equal(t.trajectory.poses, poses) and t.trajectory.speeds is not None
     assert np.array_equal(t.trajectory.speeds, traj.speeds)
+    assert t.trajectory.start_pose is not None and np.array_equal(t.trajectory.start_pose, [0.1, -0.2, 1 / 3])
     none = m.decode_trajectory(wire(m.encode_trajectory(meta(), 2, "road", 17, 0.0, "x", Trajectory(poses))),
                                TOPIC, LIMITS)
-    assert none.trajectory.speeds is None
+    assert none.trajectory.speeds is None and none.trajectory.start_pose is None
     vec = np.linspace(-1, 1, m.FEATURE_DIM).astype(np.float32)
     f = m.decode_semantic_feature(wire(m.encode_semantic_feature(meta(), 2, "road", 30, vec, 0.7, 3)), TOPIC, LIMITS)
     assert np.array_equal(f.feature, vec) and f.reuse_frames == 3 and f.iteration == 30

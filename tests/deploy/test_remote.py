@@ -26,9 +26,10 @@ def remote_spec(**options: str) -> PlannerSpec:
 @pytest.mark.parametrize(("planner", "steps", "which"), [("idm", 40, slice(None)), ("pdm-closed", 10, slice(1, 2))])
 def test_remote_scores_equal_local_scores(planner: str, steps: int, which: slice) -> None:
     scns = scenarios()[which]  # a free road, and a stopped car that the log drives into
-    # the configured vehicle: with a vehicle scaled to the logged box the remote rollout differs from
-    # the local one in the last bits of the acceleration (scores equal; not yet explained)
-    cfg = SimConfig(mode="reactive", steps=steps, ego_size="config")
+    # Bit-for-bit equality is guaranteed by construction: the planner is deterministic, and every
+    # input and output (the plan's start pose included) crosses the bus as float64 without loss.
+    # A dropped start pose once showed here as a last-bit difference in the acceleration only.
+    cfg = SimConfig(mode="reactive", steps=steps)
     try:
         local = [evaluate_scenario(s, PlannerSpec(planner), cfg) for s in scns]
         far = [evaluate_scenario(s, remote_spec(planner=planner), cfg) for s in scns]

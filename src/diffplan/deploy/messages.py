@@ -135,13 +135,15 @@ class VehicleMsg(IdlStruct, typename="diffplan_msgs::msg::dds_::Vehicle_"):
 
 @dataclass
 class PosesMsg(IdlStruct, typename="diffplan_msgs::msg::dds_::Poses_"):
-    """K rear-axle poses at t = dt ... K dt after the input's time; ``speeds`` empty or K long."""
+    """K rear-axle poses at t = dt ... K dt after the input's time; ``speeds`` empty or K long;
+    ``start_pose`` empty or the plan's x, y, heading at t = 0 (``Trajectory.start_pose``)."""
 
     dt: float64
     x: F64s
     y: F64s
     heading: F64s
     speeds: F64s
+    start_pose: F64s
 
 
 @dataclass
@@ -625,7 +627,8 @@ def decode_vehicle(m: VehicleMsg, c: _Check) -> VehicleParameters:
 def encode_poses(t: Trajectory) -> PosesMsg:
     p = np.asarray(t.poses, dtype=np.float64)
     speeds = [] if t.speeds is None else _flat(t.speeds)
-    return PosesMsg(float(t.dt), _flat(p[:, 0]), _flat(p[:, 1]), _flat(p[:, 2]), speeds)
+    start = [] if t.start_pose is None else _flat(t.start_pose)
+    return PosesMsg(float(t.dt), _flat(p[:, 0]), _flat(p[:, 1]), _flat(p[:, 2]), speeds, start)
 
 
 def decode_poses(m: PosesMsg, c: _Check) -> Trajectory:
@@ -636,7 +639,8 @@ def decode_poses(m: PosesMsg, c: _Check) -> Trajectory:
         c.fail("poses.dt", m.dt, f"the simulator steps trajectories at {DT} s")
     poses = np.stack([c.floats(f"poses.{f}", getattr(m, f), n=k) for f in ("x", "y", "heading")], axis=-1)
     speeds = c.floats("poses.speeds", m.speeds, n=k) if len(m.speeds) else None
-    return Trajectory(poses=poses, speeds=speeds, dt=float(m.dt))
+    start = c.floats("poses.start_pose", m.start_pose, n=3) if len(m.start_pose) else None
+    return Trajectory(poses=poses, speeds=speeds, dt=float(m.dt), start_pose=start)
 
 
 def _points(field: str, values: Sequence[float], c: _Check, min_points: int) -> NDArray[np.float64]:
@@ -851,7 +855,7 @@ def decode_control(m: PlannerControlMsg, topic: str, limits: Limits) -> ControlR
     return ControlRequest(meta, c.text("client", m.client), int(m.request_id), Command(m.command))
 
 
-_NO_POSES = PosesMsg(DT, [], [], [], [])
+_NO_POSES = PosesMsg(DT, [], [], [], [], [])
 
 
 def encode_reply(meta: MsgMeta, client: str, request_id: int, status: ReplyStatus, detail: str = "",
