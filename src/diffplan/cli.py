@@ -100,6 +100,11 @@ def _dataset_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--format", dest="fmt", help="override source detection")
     p.add_argument("--seed", type=int, default=0, help="seed of the random selection mode")
     p.add_argument("--sample-every", type=int, default=10, help="steps (0.1 s) between sample times")
+    p.add_argument("--subjects", choices=("designated", "all"), default="designated",
+                   help="training subjects: the (designated) ego per sample time, or every usable vehicle")
+    p.add_argument("--min-future", type=float, default=None, metavar="SECONDS",
+                   help="shortest observed future of a subject (default: the full 8 s horizon; the rest is masked)")
+    p.add_argument("--workers", type=int, default=1, help="processes building recordings in parallel")
     p.add_argument("-o", "--output", type=Path, required=True)
     p.set_defaults(func="diffplan.commands.dataset:build_cmd")
 

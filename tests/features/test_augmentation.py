@@ -245,7 +245,41 @@ def test_only_vehicles_are_candidates_and_reports_combine() -> None:
     assert total.added == rep.added + rep2.added and total.samples_per_source["synthetic"] == len(specs) + len(specs2)
 
 
-@pytest.mark.parametrize("kw, field", [({"mode": "all"}, "augment"), ({"radius_m": -1.0}, "radius"),
+def test_every_vehicle_rule_adds_each_usable_vehicle_once_per_sample_time() -> None:
+    scn = _busy_scene()  # a0 ego; a1..a5 usable vehicles (a5 100 m away: outside any radius); a6 teleports
+    inter, _ = plan_samples(scn, AugmentConfig(mode="interaction", radius_m=50.0))
+    every, rep = plan_samples(scn, AugmentConfig(mode="interaction", radius_m=50.0, subjects="all"))
+    assert [s for s in every if s.rule == "designated"] == inter  # the designated rule's samples are kept as they are
+    for c in range(20, 91, 10):
+        at = [s.subject_id for s in every if s.step == c]
+        assert len(at) == len(set(at))  # one sample per vehicle and time
+        assert set(at) == {"a0", "a1", "a2", "a3", "a4", "a5"}  # a5 too: the rule has no radius
+    # a3, a4 show no behaviour, a5 is outside the radius, a1 once its lane change is over
+    assert {s.subject_id for s in every if s.rule == "all"} == {"a1", "a3", "a4", "a5"}
+    assert {s.step for s in every if s.rule == "all" and s.subject_id == "a1"} == \
+        {s.step for s in inter if s.step not in {i.step for i in inter if i.subject_id == "a1"}}
+    assert all(s.augmented and s.behaviours == () for s in every if s.rule == "all")
+    assert "a6" not in {s.subject_id for s in every}  # the filters still apply
+    assert rep.added == sum(s.augmented for s in every)
+
+
+def test_short_futures_make_subjects_of_vehicles_that_leave_the_log() -> None:
+    leaves = np.arange(T) < 75  # observed 7.5 s: 2 s of history and at most 5.4 s of future
+    scn = log_of(tracks([straight(0, 0, 8.0), straight(20, 3.5, 9.0)], [np.ones(T, bool), leaves]), ego_id="a0")
+    full, _ = plan_samples(scn, AugmentConfig(mode="none", subjects="all"))
+    assert {s.subject_id for s in full} == {"a0"}
+    short, _ = plan_samples(scn, AugmentConfig(mode="none", subjects="all", min_future_steps=30))
+    a1 = [s.step for s in short if s.subject_id == "a1"]
+    assert a1 == [20, 30, 40]  # needs 30 observed future steps: step 40 + 30 < 75 <= 50 + 30
+    assert [s.step for s in short if s.subject_id == "a0"] == list(range(20, T - 30, 10))
+    f = features_from_scenario(recenter(scn, SampleSpec("a1", 40, True, rule="all")), "a1", 40, ())
+    assert int(f.ego_future_valid.sum()) == 74 - 40  # observed steps 41..74; the rest masked
+    assert not f.ego_future_valid[34:].any()
+
+
+@pytest.mark.parametrize("kw, field", [({"mode": "all"}, "augment"), ({"subjects": "some"}, "subjects"),
+                                       ({"min_future_steps": 0}, "min_future_steps"),
+                                       ({"min_future_steps": 81}, "min_future_steps"), ({"radius_m": -1.0}, "radius"),
                                        ({"radius_m": float("nan")}, "radius"), ({"sample_every": 0}, "sample_every"),
                                        ({"max_targets": -2}, "max_targets")])
 def test_bad_options(kw: dict[str, object], field: str) -> None:

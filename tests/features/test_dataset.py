@@ -79,6 +79,29 @@ def test_manifest_counts_and_no_recording_on_both_sides(cache: Path) -> None:
     assert len({s["id"] for s in index}) == len(index)
 
 
+def test_every_vehicle_subjects_in_two_workers_equal_one_worker(data_dir: Path, tmp_path: Path) -> None:
+    one = build_dataset([data_dir], tmp_path / "one", augment="interaction", subjects="all", chunk_size=4)
+    two = build_dataset([data_dir], tmp_path / "two", augment="interaction", subjects="all", chunk_size=4, workers=2)
+    index = json.loads((tmp_path / "one" / "samples.json").read_text())
+    assert json.loads((tmp_path / "two" / "samples.json").read_text()) == index
+    assert [c["file"] for c in one.chunks] == [c["file"] for c in two.chunks]
+    a, b = CachedDataset(tmp_path / "one", "train"), CachedDataset(tmp_path / "two", "train")
+    for i in (0, len(a) // 2, len(a) - 1):
+        for f in fields(PlanningFeatures):
+            np.testing.assert_array_equal(getattr(a[i], f.name), getattr(b[i], f.name), err_msg=f.name)
+    # three vehicles, each usable at every one of the 8 sample times of every log
+    assert one.num_samples == 3 * 8 * len(NAMES) and len({(s["recording"], s["subject_id"], s["step"])
+                                                         for s in index}) == one.num_samples
+    rules = one.data["per_source_rule_split"]["sumo"]
+    assert sum(sum(v.values()) for v in rules.values()) == one.num_samples
+    assert sum(rules["original"].values()) == 8 * len(NAMES)
+    assert sum(rules["every-vehicle"].values()) == sum(s["rule"] == "all" for s in index) > 0
+    assert rules["original"]["val"] == 8  # rec_d
+    assert one.options["augmentation"]["subjects"] == "all"
+    with pytest.raises(DataError, match="workers"):
+        build_dataset([data_dir], tmp_path / "bad", workers=0)
+
+
 # ------------------------------------------------------------------ reading
 
 def test_cached_samples_equal_freshly_built_features(cache: Path, data_dir: Path) -> None:

@@ -11,22 +11,31 @@ from rich.table import Table
 from diffplan.evaluation.report import wide_console
 from diffplan.features.dataset import SPLITS, Manifest, build_dataset
 from diffplan.scenario.augmentation import BEHAVIOURS
+from diffplan.scenario.datatypes import DT
 
 
 def _tables(manifest: Manifest, console: Console) -> None:
     data = manifest.data
     by_split = data.get("per_split_source", {})
     report = data.get("augmentation_report", {})
-    added = report.get("added_per_source", {})
+    aug = manifest.options.get("augmentation", {})
     src = Table(title=f"{manifest.num_samples} samples in {manifest.path.parent} "
-                      f"(augment={manifest.options['augment']}, radius={manifest.options['radius_m']:g} m)")
-    for col in ("source", "samples", "original", "augmented", *SPLITS):
+                      f"(augment={manifest.options['augment']}, radius={manifest.options['radius_m']:g} m, "
+                      f"subjects={aug.get('subjects', 'designated')})")
+    kinds = ("original", "augmented", "every-vehicle")
+    for col in ("source", "samples", *kinds, *SPLITS):
         src.add_column(col, justify="left" if col == "source" else "right")
+    rule = data.get("per_source_rule_split", {})
+
+    def kind_count(source: str, kind: str) -> int:
+        return sum(rule.get(source, {}).get(kind, {}).values())
+
     for source, n in manifest.per_source.items():
-        src.add_row(source, str(n), str(n - added.get(source, 0)), str(added.get(source, 0)),
+        src.add_row(source, str(n), *(str(kind_count(source, k)) for k in kinds),
                     *(str(by_split.get(sp, {}).get(source, 0)) for sp in SPLITS))
-    src.add_row("[b]total[/b]", f"[b]{manifest.num_samples}[/b]", str(data.get("original", 0)),
-                str(data.get("augmented", 0)), *(str(manifest.per_split[sp]) for sp in SPLITS))
+    src.add_row("[b]total[/b]", f"[b]{manifest.num_samples}[/b]",
+                *(str(sum(kind_count(s, k) for s in manifest.per_source)) for k in kinds),
+                *(str(manifest.per_split[sp]) for sp in SPLITS))
     console.print(src)
     beh = Table(title="augmented samples per behaviour (a sample counts for each behaviour it shows)")
     beh.add_column("behaviour")
@@ -52,9 +61,11 @@ def build_cmd(args: argparse.Namespace) -> int:
         def on_progress(done: int, total: int, recording: str) -> None:
             bar.update(task, completed=done, total=total, description=f"built {recording}")
 
+        min_future = None if args.min_future is None else round(args.min_future / DT)
         manifest = build_dataset(args.data, args.output, augment=args.augment, radius=args.radius, fmt=args.fmt,
                                  seed=args.seed, sample_every=args.sample_every, progress=on_progress,
-                                 log=console.print)
+                                 log=console.print, subjects=args.subjects, min_future_steps=min_future,
+                                 workers=args.workers)
     _tables(manifest, console)
     console.print(f"manifest: {manifest.path}")
     return 0

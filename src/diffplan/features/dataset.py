@@ -46,10 +46,12 @@ from diffplan.scenario.augmentation import (
     AugmentationReport,
     AugmentConfig,
     Mode,
+    SubjectRule,
     combine,
     plan_samples,
     recenter,
 )
+from diffplan.scenario.datatypes import FUTURE_STEPS
 from diffplan.scenario.loaders import find_recordings, get_loader
 
 SCHEMA_VERSION = 2  #: 2: the ego steering feature follows the simulator's logged-state rule
@@ -237,36 +239,70 @@ class _ChunkWriter:
         self.buffer = []
 
 
+def _build_recording(tmp: Path, i: int, rec: dict[str, Any], chunk_size: int, aug: AugmentConfig,
+                     cfg: FeatureConfig) -> tuple[list[dict[str, Any]], list[dict[str, Any]], AugmentationReport]:
+    """One recording's samples into chunk files ``tmp/chunks/{i:04d}_*.npz``: (sample rows with
+    chunk numbers local to this recording, its chunks, its augmentation report)."""
+    log = get_loader(rec["format"]).load_recording(Path(rec["path"]))
+    specs, report = plan_samples(log, aug)
+    writer = _ChunkWriter(tmp, i, chunk_size)
+    source, name = log.metadata.source, log.metadata.recording
+    samples: list[dict[str, Any]] = []
+    for spec in specs:
+        scn = recenter(log, spec, aug)
+        k, row = writer.add(features_from_scenario(scn, spec.subject_id, spec.step, scn.route, cfg))
+        samples.append({"id": f"{source}:{name}:{spec.subject_id}:{spec.step}", "source": source,
+                        "recording": name, "subject_id": spec.subject_id, "step": spec.step,
+                        "time_s": round(float(log.timestamps[spec.step]), 3), "augmented": spec.augmented,
+                        "rule": spec.rule, "behaviours": list(spec.behaviours),
+                        "distance_m": round(spec.distance_m, 3), "chunk": k, "row": row})
+    writer.flush()
+    return samples, [{**c, "source": source, "recording": name} for c in writer.chunks], report
+
+
+def _build_job(job: tuple[Path, int, dict[str, Any], int, AugmentConfig, FeatureConfig]) -> tuple[
+        list[dict[str, Any]], list[dict[str, Any]], AugmentationReport]:
+    return _build_recording(*job)
+
+
+def _recording_results(tmp: Path, options: dict[str, Any], aug: AugmentConfig, cfg: FeatureConfig,
+                       workers: int) -> Iterator[tuple[list[dict[str, Any]], list[dict[str, Any]], AugmentationReport]]:
+    """Each recording's result in input order, built in ``workers`` processes (1: in this one).
+    Every worker writes its own chunk files and holds one recording at a time, so memory is bounded
+    by the largest recording, not by the dataset."""
+    inputs = options["inputs"]
+    jobs = [(tmp, i, rec, int(options["chunk_size"]), aug, cfg) for i, rec in enumerate(inputs)]
+    if workers <= 1 or len(jobs) <= 1:
+        yield from map(_build_job, jobs)
+        return
+    import multiprocessing as mp
+
+    # forkserver: no torch/numba state inherited from the parent; results come back in input order
+    with mp.get_context("forkserver").Pool(min(workers, len(jobs)), maxtasksperchild=8) as pool:
+        yield from pool.imap(_build_job, jobs, chunksize=1)
+
+
 def _build_into(tmp: Path, options: dict[str, Any], aug: AugmentConfig, cfg: FeatureConfig,
-                progress: Progress | None) -> dict[str, Any]:
+                progress: Progress | None, workers: int = 1) -> dict[str, Any]:
     (tmp / CHUNK_DIR).mkdir(parents=True)
     samples: list[dict[str, Any]] = []
     chunks: list[dict[str, Any]] = []
     reports: list[AugmentationReport] = []
     inputs = options["inputs"]
-    for i, rec in enumerate(inputs):
-        log = get_loader(rec["format"]).load_recording(Path(rec["path"]))
-        specs, report = plan_samples(log, aug)
+    for i, (rec_samples, rec_chunks, report) in enumerate(_recording_results(tmp, options, aug, cfg, workers)):
+        for smp in rec_samples:
+            smp["chunk"] += len(chunks)
+        samples += rec_samples
+        chunks += rec_chunks
         reports.append(report)
-        writer = _ChunkWriter(tmp, i, options["chunk_size"])
-        source, name = log.metadata.source, log.metadata.recording
-        for spec in specs:
-            scn = recenter(log, spec, aug)
-            k, row = writer.add(features_from_scenario(scn, spec.subject_id, spec.step, scn.route, cfg))
-            samples.append({"id": f"{source}:{name}:{spec.subject_id}:{spec.step}", "source": source,
-                            "recording": name, "subject_id": spec.subject_id, "step": spec.step,
-                            "time_s": round(float(log.timestamps[spec.step]), 3), "augmented": spec.augmented,
-                            "behaviours": list(spec.behaviours), "distance_m": round(spec.distance_m, 3),
-                            "chunk": len(chunks) + k, "row": row})
-        writer.flush()
-        chunks += [{**c, "source": source, "recording": name} for c in writer.chunks]
         if progress is not None:
-            progress(i + 1, len(inputs), f"{source}:{name}")
-    splits, notes = split_recordings([(c["source"], c["recording"]) for c in chunks])
+            progress(i + 1, len(inputs), f"{rec_chunks[0]['source']}:{rec_chunks[0]['recording']}" if rec_chunks
+                     else Path(inputs[i]["path"]).name)
+    splits, notes = split_recordings(sorted({(c["source"], c["recording"]) for c in chunks}))
     for c in chunks:
         c["split"] = splits[(c["source"], c["recording"])]
-    for s in samples:
-        s["split"] = splits[(s["source"], s["recording"])]
+    for smp in samples:
+        smp["split"] = splits[(smp["source"], smp["recording"])]
     (tmp / INDEX).write_text(json.dumps(samples))
     report = combine(reports, aug.mode, aug.radius_m)
     return {
@@ -276,12 +312,23 @@ def _build_into(tmp: Path, options: dict[str, Any], aug: AugmentConfig, cfg: Fea
         "per_split": {sp: sum(s["split"] == sp for s in samples) for sp in SPLITS},
         "per_split_source": {sp: dict(sorted(Counter(s["source"] for s in samples if s["split"] == sp).items()))
                              for sp in SPLITS},
+        "per_source_rule_split": _per_source_rule_split(samples),
         "original": report.original, "augmented": report.added,
         "split": {"rule": SPLIT_RULE, "notes": notes,
                   "recordings": {sp: sorted(f"{a}:{b}" for (a, b), v in splits.items() if v == sp) for sp in SPLITS}},
         "augmentation_report": asdict(report), "options": options, "chunks": chunks,
         "index_sha256": _sha256(tmp / INDEX),
     }
+
+
+def _per_source_rule_split(samples: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, int]]]:
+    """source -> sample kind (original / augmented / every-vehicle) -> split -> count."""
+    out: dict[str, dict[str, dict[str, int]]] = {}
+    for smp in samples:
+        kind = "every-vehicle" if smp.get("rule") == "all" else "augmented" if smp["augmented"] else "original"
+        by_split = out.setdefault(smp["source"], {}).setdefault(kind, dict.fromkeys(SPLITS, 0))
+        by_split[smp["split"]] += 1
+    return {k: out[k] for k in sorted(out)}
 
 
 def _replace_dir(tmp: Path, out: Path) -> None:
@@ -298,15 +345,23 @@ def _replace_dir(tmp: Path, out: Path) -> None:
 def build_dataset(paths: Sequence[Path | str], out_dir: Path | str, augment: str = "none", radius: float = 50.0,
                   fmt: str | None = None, seed: int = 0, sample_every: int = 10, cfg: FeatureConfig = FeatureConfig(),
                   chunk_size: int = 256, progress: Progress | None = None,
-                  log: Callable[[str], None] | None = None) -> Manifest:
+                  log: Callable[[str], None] | None = None, subjects: str = "designated",
+                  min_future_steps: int | None = None, workers: int = 1) -> Manifest:
     """Build (or reuse, when usable) the cache of every planning sample under ``paths``.
 
     ``augment`` is the mode (none / interaction / random), ``radius`` the screening radius in metres,
-    ``sample_every`` the steps between sample times. ``progress(done, total, recording)`` is called
-    after each recording; ``log`` receives one line on reuse or on why a cache is rebuilt.
+    ``sample_every`` the steps between sample times, ``subjects`` the subject rule (designated / all)
+    and ``min_future_steps`` the shortest observed future a subject may have (None: the full
+    horizon; shorter futures are masked). ``workers`` processes build recordings in parallel (the
+    result does not depend on it). ``progress(done, total, recording)`` is called after each
+    recording; ``log`` receives one line on reuse or on why a cache is rebuilt.
     """
     out = Path(out_dir)
-    aug = AugmentConfig(mode=cast(Mode, augment), radius_m=float(radius), seed=seed, sample_every=sample_every).check()
+    if workers < 1:
+        raise DataError(out, "workers", workers, "must be >= 1")
+    aug = AugmentConfig(mode=cast(Mode, augment), radius_m=float(radius), seed=seed, sample_every=sample_every,
+                        subjects=cast(SubjectRule, subjects),
+                        min_future_steps=FUTURE_STEPS if min_future_steps is None else int(min_future_steps)).check()
     if chunk_size < 1:
         raise DataError(out, "chunk_size", chunk_size, "must be >= 1")
     options = dataset_options([Path(p) for p in paths], aug, cfg, fmt, chunk_size)
@@ -322,7 +377,7 @@ def build_dataset(paths: Sequence[Path | str], out_dir: Path | str, augment: str
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
-        data = _build_into(tmp, options, aug, cfg, progress)
+        data = _build_into(tmp, options, aug, cfg, progress, workers)
         (tmp / MANIFEST).write_text(json.dumps(data, indent=1))
         _replace_dir(tmp, out)
     finally:

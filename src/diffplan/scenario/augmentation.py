@@ -16,6 +16,21 @@ Original subject:
 Every subject, original or augmented, passes the same track filters (``track_filter``) over its
 whole sample window (history + now + future).
 
+Subject rule (``subjects``):
+- ``designated`` (the default, and the rule of the paper's augmentation tables): the original
+  subject above, plus the augmentation targets;
+- ``all``: every vehicle that passes the filters at a sample time is a training subject (the
+  recorded ego too). The designated subject and the augmentation targets keep their role and
+  behaviours; every other usable vehicle is added with ``rule = "all"``. This is how the
+  ego-less drone logs (TAF-BW, SinD, highD, exiD) give a training set two orders of magnitude
+  larger than one ego per log would.
+
+Futures shorter than the horizon (``min_future_steps`` < ``future_steps``): a vehicle that leaves
+the recorded area (highD's 420 m section: median 9 s in view) can still be a subject when it is
+observed for at least ``min_future_steps`` after now; the filters then run over the observed part
+and the steps beyond it are masked out of the imitation target (``ego_future_valid``), as nuPlan's
+feature builders mask a future the log does not have. The default keeps the full horizon.
+
 Augmentation (at sample times that have an original sample): candidates are the other vehicles
 observed now within ``radius_m`` of the original subject that pass the filters.
 - ``interaction``: candidates showing at least one of the five behaviours (``detect_behaviours``
@@ -49,6 +64,8 @@ from diffplan.scenario.mapmatch import match_path, route_from_path
 
 Mode = Literal["none", "interaction", "random"]
 MODES: tuple[str, ...] = get_args(Mode)
+SubjectRule = Literal["designated", "all"]
+SUBJECT_RULES: tuple[str, ...] = get_args(SubjectRule)
 #: The interaction behaviours in priority order (the names used in reports and the dataset index).
 BEHAVIOURS = ("lane_change", "intersection", "low_ttc", "high_lateral_accel", "high_speed")
 FILTER_REASONS = ("validity", "continuity", "plausibility")
@@ -91,6 +108,8 @@ class AugmentConfig:
     future_steps: int = FUTURE_STEPS
     max_targets: int = 0  # per sample time in interaction mode; 0 = every qualifying candidate
     seed: int = 0
+    subjects: SubjectRule = "designated"
+    min_future_steps: int = FUTURE_STEPS  # a subject must be observed this long after now (<= future_steps)
     filters: FilterConfig = FilterConfig()
     behaviours: BehaviourConfig = BehaviourConfig()
 
@@ -104,6 +123,12 @@ class AugmentConfig:
                 raise DataError("<options>", name, getattr(self, name), "must be >= 1")
         if self.max_targets < 0:
             raise DataError("<options>", "max_targets", self.max_targets, "must be >= 0")
+        if self.subjects not in SUBJECT_RULES:
+            raise DataError("<options>", "subjects", self.subjects,
+                            f"unknown rule; use one of {', '.join(SUBJECT_RULES)}")
+        if not 1 <= self.min_future_steps <= self.future_steps:
+            raise DataError("<options>", "min_future_steps", self.min_future_steps,
+                            f"must be between 1 and the horizon ({self.future_steps} steps)")
         return self
 
 
@@ -116,6 +141,7 @@ class SampleSpec:
     augmented: bool
     behaviours: tuple[str, ...] = ()
     distance_m: float = 0.0  # from the original subject at t = 0 (0 for the original itself)
+    rule: str = "designated"  # "designated" (original or augmentation target) or "all" (every-vehicle rule)
 
 
 @dataclass(frozen=True)
@@ -342,8 +368,9 @@ def behaviours_at(log: Scenario, subject_id: str, step: int, cfg: BehaviourConfi
 # ------------------------------------------------------------------ sampling a log
 
 def sample_steps(num_steps: int, cfg: AugmentConfig) -> range:
-    """Sample times: every sample_every steps with a full history before and a full future after."""
-    return range(cfg.history_steps, num_steps - cfg.future_steps, cfg.sample_every)
+    """Sample times: every sample_every steps with a full history before and at least
+    ``min_future_steps`` of log after (the full future by default)."""
+    return range(cfg.history_steps, num_steps - cfg.min_future_steps, cfg.sample_every)
 
 
 class _LogView:
@@ -355,11 +382,24 @@ class _LogView:
         self._verdict: dict[tuple[int, int], str | None] = {}
         self._lanes: dict[int, list[str | None]] = {}
 
+    def future_stop(self, row: int, step: int) -> int:
+        """End (exclusive) of the sample window: the full horizon, or with ``min_future_steps`` <
+        ``future_steps`` the end of the track's observed run when that comes first (never before
+        ``step + min_future_steps + 1``: a shorter run fails the validity filter)."""
+        c, tr = self.cfg, self.tracks
+        full = step + c.future_steps + 1
+        if c.min_future_steps >= c.future_steps:
+            return full
+        stop = min(full, tr.num_steps)
+        gaps = np.flatnonzero(~tr.valid[row, step:stop])
+        end = step + int(gaps[0]) if len(gaps) else stop
+        return max(end, step + c.min_future_steps + 1)
+
     def verdict(self, row: int, step: int) -> str | None:
         key = (row, step)
         if key not in self._verdict:
             c = self.cfg
-            self._verdict[key] = track_filter(self.tracks, row, step - c.history_steps, step + c.future_steps + 1,
+            self._verdict[key] = track_filter(self.tracks, row, step - c.history_steps, self.future_stop(row, step),
                                               c.filters)
         return self._verdict[key]
 
@@ -377,9 +417,9 @@ class _LogView:
         return self._lanes[row][start:stop]
 
     def behaviours(self, row: int, step: int) -> tuple[str, ...]:
-        stop = step + self.cfg.future_steps + 1
+        stop = self.future_stop(row, step)
         return detect_behaviours(self.log, row, step, self.lanes(row, step, stop), self.cfg.behaviours,
-                                 self.cfg.future_steps)
+                                 stop - step - 1)
 
 
 def _vehicle_rows(tr: AgentTracks) -> NDArray[np.intp]:
@@ -437,6 +477,20 @@ def _targets(view: _LogView, subject: int, step: int, report: Counter[str]) -> l
     return [SampleSpec(str(tr.ids[r]), step, True, b, d) for r, d, b in chosen]
 
 
+def _every_vehicle(view: _LogView, step: int, taken: set[str]) -> list[SampleSpec]:
+    """The ``all`` subject rule at one sample time: every other vehicle observed now that passes
+    the filters, in row order (distance from the original subject recorded for reference)."""
+    tr = view.tracks
+    rows = _vehicle_rows(tr)
+    rows = rows[tr.valid[rows, step]]
+    out = []
+    for r in rows:
+        sid = str(tr.ids[r])
+        if sid not in taken and view.verdict(int(r), step) is None:
+            out.append(SampleSpec(sid, step, True, rule="all"))
+    return out
+
+
 def plan_samples(log: Scenario, cfg: AugmentConfig = AugmentConfig()) -> tuple[list[SampleSpec], AugmentationReport]:
     """Every planning sample of a whole log (original and augmented) and the log's report."""
     cfg.check()
@@ -449,9 +503,12 @@ def plan_samples(log: Scenario, cfg: AugmentConfig = AugmentConfig()) -> tuple[l
     for c in steps:
         if c not in subjects:
             continue
-        specs.append(SampleSpec(str(tr.ids[subjects[c]]), c, False))
+        here = [SampleSpec(str(tr.ids[subjects[c]]), c, False)]
         if cfg.mode != "none":
-            specs += _targets(view, subjects[c], c, counts)
+            here += _targets(view, subjects[c], c, counts)
+        if cfg.subjects == "all":
+            here += _every_vehicle(view, c, {s.subject_id for s in here})
+        specs += here
     added = [s for s in specs if s.augmented]
     per_behaviour = Counter(b for s in added for b in s.behaviours)
     src = log.metadata.source
