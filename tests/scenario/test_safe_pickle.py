@@ -5,7 +5,12 @@ from __future__ import annotations
 import functools
 import os
 import pickle
+import struct
 import subprocess
+import sys
+import time
+import types
+from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +18,7 @@ import numpy as np
 import pytest
 
 from diffplan.errors import DataError, UnsafePickleError
+from diffplan.scenario.loaders import safe_pickle
 from diffplan.scenario.loaders.safe_pickle import safe_load
 
 
@@ -180,3 +186,139 @@ def test_every_shared_nuscenes_pickle_loads_like_the_standard_unpickler(data_roo
         with path.open("rb") as fh:
             reference = pickle.load(fh)  # the shared files are trusted: the standard loader is the reference
         _assert_same(safe_load(path), reference, path.name)
+
+
+# ---------------------------------------------------------------- what real ScenarioNet datasets pickle
+
+def test_scenario_description_and_defaultdict_become_plain_dicts(tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    # pickle a stand-in ScenarioDescription under metadrive's module path (metadrive itself is not installed)
+    for name in ("metadrive", "metadrive.scenario", "metadrive.scenario.scenario_description"):
+        monkeypatch.setitem(sys.modules, name, types.ModuleType(name))
+    description = type("ScenarioDescription", (dict,), {"__module__": "metadrive.scenario.scenario_description"})
+    sys.modules["metadrive.scenario.scenario_description"].ScenarioDescription = description  # type: ignore[attr-defined]
+    counts: defaultdict[str, int] = defaultdict(int, {"VEHICLE": 40})
+    data = description(id="x", metadata={"number_summary": {"each_type": counts}}, tracks={"1": np.arange(3.0)})
+    path = _write(tmp_path, data)
+    monkeypatch.delitem(sys.modules, "metadrive.scenario.scenario_description")  # loading must not need it
+    out = safe_load(path)
+    assert type(out) is dict and set(out) == {"id", "metadata", "tracks"}
+    each = out["metadata"]["number_summary"]["each_type"]  # type: ignore[index]
+    assert type(each) is dict and each == {"VEHICLE": 40}
+    assert "metadrive" not in sys.modules or not hasattr(sys.modules["metadrive"], "scenario")
+
+
+def test_defaultdict_factories_are_not_callable_on_their_own(tmp_path: Path) -> None:
+    assert _refused(_write(tmp_path, _Reduce(int, ("12",)))).value == "builtins.int"
+    assert _refused(_write(tmp_path, _Reduce(dict, ()))).value == "builtins.dict"
+    marker = tmp_path / "PWNED"
+    path = _write(tmp_path, defaultdict(functools.partial(os.system, f"touch {marker}")))
+    assert _refused(path).value == "functools.partial"
+    assert not marker.exists()
+
+
+def test_every_shared_waymo_pickle_loads_like_a_trusting_unpickler(data_root: Path) -> None:
+    class Trusting(pickle.Unpickler):  # the shared files are trusted: the reference maps the two classes
+        def find_class(self, module: str, name: str) -> Any:
+            if name == "ScenarioDescription":
+                return dict
+            return super().find_class(module, name)
+
+    def plain(o: Any) -> Any:
+        if isinstance(o, dict):
+            return {k: plain(v) for k, v in o.items()}
+        if isinstance(o, list | tuple):
+            return type(o)(plain(v) for v in o)
+        return o
+
+    files = sorted((data_root / "womd").glob("sd_*.pkl"))
+    assert len(files) == 7
+    for path in files:
+        with path.open("rb") as fh:
+            reference = plain(Trusting(fh).load())
+        _assert_same(safe_load(path), reference, path.name)
+
+
+# ---------------------------------------------------------------- resource bombs: refused fast, memory bounded
+
+def _bomb_time(path: Path) -> DataError:
+    start = time.perf_counter()
+    with pytest.raises(DataError) as info:
+        safe_load(path)
+    assert time.perf_counter() - start < 0.5
+    assert info.value.path == str(path)
+    assert "\n" not in str(info.value)
+    return info.value
+
+
+def _raw(tmp_path: Path, data: bytes) -> Path:
+    path = tmp_path / "sd_bomb.pkl"
+    path.write_bytes(data)
+    return path
+
+
+def test_billion_laughs_list_is_refused_fast(tmp_path: Path) -> None:
+    bomb: list[Any] = []
+    for _ in range(30):
+        bomb = [bomb] * 10  # 10^30 elements reachable, 30 unique lists
+    path = _write(tmp_path, {"tracks": bomb})
+    assert path.stat().st_size < 1000
+    err = _bomb_time(path)
+    assert err.field == "pickle" and "shared references" in err.reason
+
+
+def test_billion_laughs_dict_is_refused_fast(tmp_path: Path) -> None:
+    bomb: dict[str, Any] = {}
+    for _ in range(30):
+        bomb = {str(i): bomb for i in range(10)}
+    path = _write(tmp_path, bomb)
+    assert path.stat().st_size < 2000  # the keys are written once per level: 30 x 10 short strings
+    assert "shared references" in _bomb_time(path).reason
+
+
+def test_moderate_sharing_still_loads(tmp_path: Path) -> None:
+    row = [np.arange(3.0)] * 4
+    out = safe_load(_write(tmp_path, {"a": row, "b": row, "c": (row, row)}))
+    assert isinstance(out, dict) and len(out["a"]) == 4
+    assert type(out["c"][1][3]) is np.ndarray
+
+
+def test_huge_array_shapes_are_refused_before_allocating(tmp_path: Path) -> None:
+    reconstruct = np.ndarray.__reduce__(np.zeros(1))[0]  # numpy's own _reconstruct, as arrays pickle
+    claim = _Reduce.__new__(_Reduce)
+    claim.__reduce__ = lambda: (reconstruct, (np.ndarray, (0,), b"b"),  # type: ignore[method-assign]
+                                (1, (10**6, 10**6), np.dtype("f8"), False, b""))
+    err = _bomb_time(_write(tmp_path, claim))
+    assert err.field == "ndarray shape" and err.value == (10**6, 10**6)
+    frombuffer = np.zeros(1).__reduce_ex__(5)[0]  # numpy._core.numeric._frombuffer (protocol 5)
+    err = _bomb_time(_write(tmp_path, _Reduce(frombuffer, (b"", np.dtype("u1"), (2**32, 2**32), "C"))))
+    assert err.field == "ndarray shape"  # 2^64 elements: would wrap to 0 bytes in int64
+
+
+def test_huge_declared_lengths_are_refused_before_allocating(tmp_path: Path) -> None:
+    # BINBYTES8, BINUNICODE8 and BYTEARRAY8 claiming 10^12 bytes; LONG4 claiming 2^31 bytes
+    for opcode in (b"\x8e", b"\x8d", b"\x96"):
+        err = _bomb_time(_raw(tmp_path, b"\x80\x05" + opcode + struct.pack("<Q", 10**12) + b"abc."))
+        assert err.field == "pickle" and "truncated or corrupt" in err.reason
+    _bomb_time(_raw(tmp_path, b"\x80\x04\x8b" + struct.pack("<i", 2**31 - 1) + b"abc."))
+
+
+def test_huge_memo_index_is_refused(tmp_path: Path) -> None:
+    # LONG_BINPUT 2^31: the C unpickler would allocate and zero a 16 GB memo table
+    err = _bomb_time(_raw(tmp_path, b"\x80\x04Nr" + struct.pack("<I", 2**31) + b"."))
+    assert "memo index" in err.reason
+
+
+def test_deep_nesting_and_cycles_are_refused(tmp_path: Path) -> None:
+    depth = 100_000  # EMPTY_LIST x n, APPEND x n-1: the C unpickler builds it without recursion
+    err = _bomb_time(_raw(tmp_path, b"\x80\x04" + b"]" * depth + b"a" * (depth - 1) + b"."))
+    assert "nested deeper" in err.reason
+    loop: list[Any] = []
+    loop.append(loop)
+    assert "holds itself" in _bomb_time(_write(tmp_path, {"a": loop})).reason
+
+
+def test_oversized_file_is_refused_unread(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(safe_pickle, "MAX_FILE_BYTES", 100)
+    err = _bomb_time(_write(tmp_path, {"a": np.zeros(100)}))
+    assert err.field == "file" and "too large" in err.reason

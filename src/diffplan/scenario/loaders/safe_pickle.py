@@ -24,11 +24,36 @@ The admitted names are not numpy's own callables but guards:
 - Only plain dtypes are admitted: bool, integers, floats, complex, fixed-width str/bytes and
   datetimes. Object, structured and sub-array dtypes are refused, even when their elements are plain
   data, so an object array cannot smuggle a pointer interpretation or a hostile element.
+
+Real ScenarioNet datasets (the Waymo conversions) add two classes, both read as plain dicts without
+importing anything: ``metadrive.scenario.scenario_description.ScenarioDescription`` (ScenarioNet's
+dict subclass for the top level, written as ``NEWOBJ`` with no arguments) and
+``collections.defaultdict`` (``metadata.number_summary``), whose default factory
+(``builtins.int`` in the files; ``float``, ``str``, ``bool``, ``list``, ``dict``, ``tuple`` and
+``set`` are admitted too) is admitted only as that argument: as a callable of its own it refuses.
+
+Resource bounds (a pickle of a few hundred bytes must not hang or exhaust memory):
+
+- The file is read into memory (at most ``MAX_FILE_BYTES``) and its opcodes are scanned before
+  anything is built: a declared length (bytes, str, long) beyond the end of the file, or a memo
+  index larger than the number of opcodes (the C unpickler would allocate and zero a memo table of
+  that size), is refused, so every allocation is bounded by the file size.
+- Array shapes are checked against the bytes actually present, in Python integers (no overflow).
+- The conversion to plain containers is memoised by object identity, so shared references (the
+  "billion laughs" list holding the same list ten times, thirty deep) cost one visit each; it also
+  counts the elements a consumer walking the result would meet through those references, and
+  refuses more than ``MAX_EXPANDED`` (the bomb claims 10^30), self-referencing containers and
+  nesting deeper than ``MAX_DEPTH``.
+
+Not bounded: hashing a dict key or set member is done by the unpickler itself, and a tuple key
+built from shared tuples hashes every shared reference again (tuples do not cache their hash).
 """
 
 from __future__ import annotations
 
+import io
 import pickle
+import pickletools
 from pathlib import Path
 from typing import IO, Any
 
@@ -37,6 +62,12 @@ import numpy as np
 from diffplan.errors import DataError, UnsafePickleError
 
 _PLAIN_DTYPE_KINDS = frozenset("biufcUSMm")
+MAX_FILE_BYTES = 1 << 30  #: larger pickles are refused (the shared scenarios are at most 5 MB)
+MAX_DEPTH = 64  #: container nesting (the real Waymo maps nest 7 deep)
+MAX_EXPANDED = 10_000_000  #: elements met walking the result through shared references (real files: < 0.1 M)
+_LENGTH_OPS = frozenset({"BINBYTES", "BINBYTES8", "SHORT_BINBYTES", "BYTEARRAY8", "BINUNICODE",
+                         "BINUNICODE8", "SHORT_BINUNICODE", "BINSTRING", "SHORT_BINSTRING", "LONG4"})
+_PUT_OPS = frozenset({"PUT", "BINPUT", "LONG_BINPUT"})
 
 
 def _plain_dtype(path: Path, dtype: object) -> np.dtype[Any]:
@@ -47,6 +78,21 @@ def _plain_dtype(path: Path, dtype: object) -> np.dtype[Any]:
         raise UnsafePickleError(path, "dtype", str(dtype),
                                 "only plain numeric, bool, str and bytes dtypes are admitted")
     return np.dtype(dtype.str)
+
+
+def _checked_shape(path: Path, shape: object, dtype: np.dtype[Any], nbytes: int) -> tuple[int, ...]:
+    """``shape`` if it is a tuple of non-negative ints whose array of ``dtype`` holds ``nbytes`` bytes."""
+    if isinstance(shape, int):
+        shape = (shape,)
+    if not isinstance(shape, tuple) or not all(isinstance(n, int) and n >= 0 for n in shape) or len(shape) > 32:
+        raise DataError(path, "ndarray shape", shape, "not a tuple of at most 32 non-negative ints")
+    count = 1
+    for n in shape:  # Python ints: a claimed 10^12 elements cannot overflow into a match
+        count *= n
+    if count * dtype.itemsize != nbytes:
+        raise DataError(path, "ndarray shape", shape, f"needs {count * dtype.itemsize} bytes of {dtype}, "
+                        f"the pickle holds {nbytes}")
+    return shape
 
 
 class _GuardedArray(np.ndarray[Any, np.dtype[Any]]):
@@ -65,11 +111,39 @@ class _GuardedArray(np.ndarray[Any, np.dtype[Any]]):
         plain = _plain_dtype(self._source, dtype)
         if not isinstance(raw, bytes | bytearray):
             raise UnsafePickleError(self._source, "ndarray data", type(raw).__name__, "array data is not raw bytes")
+        shape = _checked_shape(self._source, shape, plain, len(raw))
         super().__setstate__((*head, shape, plain, fortran, raw))
+
+
+class _PlainDict(dict[Any, Any]):
+    """Stands in for ScenarioNet's ``ScenarioDescription``: ``NEWOBJ`` on it yields a plain dict."""
+
+    def __new__(cls, *args: object, **kwargs: object) -> Any:
+        if args or kwargs:
+            raise DataError(cls._source, "ScenarioDescription", len(args) + len(kwargs),
+                            "expected no constructor arguments")
+        return {}
+
+    _source: Path = Path("<pickle>")
+
+
+class _Factory:
+    """A builtin type admitted only as a ``defaultdict``'s default factory, never called."""
+
+    def __init__(self, path: Path, name: str) -> None:
+        self.path, self.name = path, name
+
+    def __call__(self, *args: object) -> object:
+        raise UnsafePickleError(self.path, "global", f"builtins.{self.name}",
+                                "admitted only as a defaultdict factory; calling it is refused")
+
+
+_FACTORIES = ("int", "float", "str", "bool", "list", "dict", "tuple")
 
 
 def _unpickler_class(path: Path) -> type[pickle.Unpickler]:
     guarded = type("_GuardedArrayFor", (_GuardedArray,), {"_source": path})
+    plain_dict = type("_PlainDictFor", (_PlainDict,), {"_source": path})
 
     def reconstruct(subtype: object, shape: object, typecode: object) -> np.ndarray[Any, np.dtype[Any]]:
         if subtype is not guarded:
@@ -86,11 +160,14 @@ def _unpickler_class(path: Path) -> type[pickle.Unpickler]:
         plain = _plain_dtype(path, dtype)
         if not isinstance(buf, bytes | bytearray) or order not in ("C", "F"):
             raise DataError(path, "ndarray data", type(buf).__name__, "array data is not in-band raw bytes")
-        if not isinstance(shape, tuple) or not all(isinstance(n, int) and n >= 0 for n in shape):
-            raise DataError(path, "ndarray shape", shape, "not a tuple of non-negative ints")
-        if len(buf) != plain.itemsize * int(np.prod(shape, dtype=np.int64)):
-            raise DataError(path, "ndarray data", len(buf), f"byte count does not match shape {shape} of {plain}")
-        return np.frombuffer(bytes(buf), dtype=plain).reshape(shape, order=order).copy(order=order)
+        dims = _checked_shape(path, shape, plain, len(buf))
+        return np.frombuffer(bytes(buf), dtype=plain).reshape(dims, order=order).copy(order=order)
+
+    def defaultdict(factory: object = None) -> dict[Any, Any]:
+        if factory is not None and not isinstance(factory, _Factory) and factory not in (set, frozenset):
+            raise UnsafePickleError(path, "global", "collections.defaultdict",
+                                    f"default factory {type(factory).__name__} is not a builtin type")
+        return {}  # the factory matters only for missing keys; the plain dict has none to fill
 
     allowed: dict[tuple[str, str], object] = {
         ("numpy.core.numeric", "_frombuffer"): frombuffer,
@@ -103,6 +180,9 @@ def _unpickler_class(path: Path) -> type[pickle.Unpickler]:
         ("numpy", "dtype"): np.dtype,
         ("builtins", "set"): set,  # protocols 2-3 write sets as set(list); pure containers
         ("builtins", "frozenset"): frozenset,
+        ("metadrive.scenario.scenario_description", "ScenarioDescription"): plain_dict,
+        ("collections", "defaultdict"): defaultdict,
+        **{("builtins", name): _Factory(path, name) for name in _FACTORIES},
     }
 
     class Restricted(pickle.Unpickler):
@@ -118,30 +198,93 @@ def _unpickler_class(path: Path) -> type[pickle.Unpickler]:
     return Restricted
 
 
+def _scan(path: Path, data: bytes) -> None:
+    """Refuse, before anything is built, opcodes that would make the unpickler allocate beyond the file.
+
+    ``pickletools.genops`` reads each declared length from an in-memory stream, which returns no more
+    than the file holds, and fails on a short read; memo indices must stay below the opcode count.
+    """
+    count = 0
+    try:
+        for count, (op, arg, _) in enumerate(pickletools.genops(io.BytesIO(data)), start=1):
+            if op.name in _PUT_OPS and (not isinstance(arg, int) or not 0 <= arg < count):
+                raise DataError(path, "pickle", f"{op.name} {arg}", f"memo index beyond the {count} opcodes read")
+    except ValueError as e:
+        raise DataError(path, "pickle", None, f"truncated or corrupt pickle: {e}") from None
+    if count == 0:
+        raise DataError(path, "pickle", None, "empty file")
+
+
 _CONTAINERS = (np.ndarray, np.dtype, dict, list, tuple)
 
 
-def _to_plain(path: Path, obj: Any) -> Any:
-    """Replace guarded arrays by ordinary ones and re-check loose dtypes, through every container."""
-    if isinstance(obj, _GuardedArray):
-        return obj.view(np.ndarray)
-    if isinstance(obj, np.dtype):
-        return _plain_dtype(path, obj)
-    if isinstance(obj, dict):
-        return {_to_plain(path, k): _to_plain(path, v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        if not any(isinstance(v, _CONTAINERS) for v in obj):
-            return obj  # the common case (a polyline of float tuples): nothing to convert
-        items = [_to_plain(path, v) for v in obj]
-        return items if isinstance(obj, list) else tuple(items)
-    return obj  # str, bytes, numbers, None, numpy scalars, sets/frozensets (hashable members only)
+class _Converter:
+    """Replaces guarded arrays by ordinary ones and re-checks loose dtypes, visiting each object once.
+
+    Each container's expanded size (itself plus its members, counted through every shared
+    reference as a consumer walking the result would meet them) is memoised with its conversion,
+    so the work is linear in the unique objects while a bomb of shared references is measured.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.done: dict[int, tuple[Any, int]] = {}  # id(original) -> (converted, expanded size)
+        self.keep: list[Any] = []  # originals stay alive so their ids are not reused
+        self.open: set[int] = set()  # containers being converted (a revisit is a cycle)
+
+    def __call__(self, obj: Any) -> Any:
+        return self._convert(obj, 0)[0]
+
+    def _convert(self, obj: Any, depth: int) -> tuple[Any, int]:
+        if isinstance(obj, _GuardedArray):
+            return obj.view(np.ndarray), 1
+        if isinstance(obj, np.dtype):
+            return _plain_dtype(self.path, obj), 1
+        if not isinstance(obj, dict | list | tuple):
+            return obj, 1  # str, bytes, numbers, None, numpy scalars, sets/frozensets (hashable members only)
+        key = id(obj)
+        if key in self.done:
+            return self.done[key]
+        if key in self.open:
+            raise DataError(self.path, "pickle", type(obj).__name__, "a container holds itself; refused")
+        if depth >= MAX_DEPTH:
+            raise DataError(self.path, "pickle", depth, f"containers nested deeper than {MAX_DEPTH}; refused")
+        self.open.add(key)
+        size = 1
+        out: Any
+        if isinstance(obj, dict):
+            out = {}
+            for k, v in obj.items():
+                (ck, nk), (cv, nv) = self._convert(k, depth + 1), self._convert(v, depth + 1)
+                out[ck] = cv
+                size += nk + nv
+        elif not any(isinstance(v, _CONTAINERS) for v in obj):
+            out, size = obj, 1 + len(obj)  # the common case (a polyline of float tuples): nothing to convert
+        else:
+            items = []
+            for v in obj:
+                cv, nv = self._convert(v, depth + 1)
+                items.append(cv)
+                size += nv
+            out = items if isinstance(obj, list) else tuple(items)
+        if size > MAX_EXPANDED:
+            raise DataError(self.path, "pickle", f"{type(obj).__name__} of >{MAX_EXPANDED} elements",
+                            "shared references expand beyond the element limit; refused")
+        self.open.discard(key)
+        self.done[key] = (out, size)
+        self.keep.append(obj)
+        return out, size
 
 
 def safe_load_file(path: Path, file: IO[bytes]) -> object:
     """Unpickle an open binary file with the restricted rules (``path`` names it in errors)."""
+    data = file.read(MAX_FILE_BYTES + 1)
+    if len(data) > MAX_FILE_BYTES:
+        raise DataError(path, "file", f">{MAX_FILE_BYTES} bytes", "pickle too large; refused")
+    _scan(path, data)
     try:
-        raw = _unpickler_class(path)(file).load()
-        return _to_plain(path, raw)
+        raw = _unpickler_class(path)(io.BytesIO(data)).load()
+        return _Converter(path)(raw)
     except DataError:
         raise
     except RecursionError:
