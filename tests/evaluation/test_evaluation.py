@@ -43,7 +43,13 @@ def test_idm_avoids_the_stopped_car_that_the_log_hits() -> None:
 def test_summary_has_the_documented_keys() -> None:
     res = evaluate(scenarios()[:1], PlannerSpec("idm"), SimConfig(), progress=False)
     s = summary(res, "idm", "nonreactive", ["x"])
-    assert {"score", "num_scenarios", "metrics", "per_scenario", "per_type"} <= set(s)
+    assert {"score", "score_ci95", "num_scenarios", "metrics", "per_scenario", "per_type", "per_source"} <= set(s)
+    lo, hi = s["score_ci95"]
+    assert lo == hi == s["score"]  # one scenario: no spread to resample
+    two = summary(evaluate(scenarios(), PlannerSpec("log-replay"), SimConfig(), progress=False), "lr", "nonreactive",
+                  ["x"])
+    scores = [100 * r["score"] for r in two["per_scenario"]]
+    assert min(scores) <= two["score_ci95"][0] <= two["score"] <= two["score_ci95"][1] <= max(scores)
     row = s["per_scenario"][0]
     assert {"id", "type", "score", "failure", "metrics"} <= set(row)
     json.dumps(s)  # serialisable

@@ -30,8 +30,9 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
     out: Path = args.output
     data = summary(results, args.planner, args.mode, [str(p) for p in args.data])
     write_summary(out / "summary.json", data)
-    print_tables(results, f"{args.planner} ({args.mode}): score {data['score']:.2f} on {len(results)} scenarios",
-                 console)
+    lo, hi = data["score_ci95"]
+    print_tables(results, f"{args.planner} ({args.mode}): score {data['score']:.2f} "
+                          f"(95 % CI {lo:.2f}-{hi:.2f}) on {len(results)} scenarios", console)
     chosen = list(args.animate_ids or [])
     if args.animate:
         worst = sorted(results, key=lambda r: (r.score, r.scenario_id))[: args.animate]

@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.table import Table
 
 from diffplan.evaluation.runner import ScenarioResult
+from diffplan.evaluation.stats import Interval, bootstrap_mean
 from diffplan.metrics import CLS_METRICS
 
 SHORT = {
@@ -44,11 +45,30 @@ def score(results: Sequence[ScenarioResult]) -> float:
     return 100.0 * float(np.mean([r.score for r in results])) if results else float("nan")
 
 
-def per_type(results: Sequence[ScenarioResult]) -> dict[str, dict[str, float]]:
+def score_interval(results: Sequence[ScenarioResult]) -> Interval:
+    """The score with its 95 % percentile-bootstrap interval over the scenarios."""
+    return bootstrap_mean([r.score for r in results])
+
+
+def per_type(results: Sequence[ScenarioResult]) -> dict[str, dict[str, Any]]:
     groups: dict[str, list[ScenarioResult]] = {}
     for r in results:
         groups.setdefault(r.scenario_type or "-", []).append(r)
-    return {t: {"score": score(g), "num_scenarios": len(g), **metric_means(g)} for t, g in sorted(groups.items())}
+    return {t: {"score": score(g), "score_ci95": list(_ci(g)), "num_scenarios": len(g), **metric_means(g)}
+            for t, g in sorted(groups.items())}
+
+
+def per_source(results: Sequence[ScenarioResult]) -> dict[str, dict[str, Any]]:
+    groups: dict[str, list[ScenarioResult]] = {}
+    for r in results:
+        groups.setdefault(r.source or "-", []).append(r)
+    return {s: {"score": score(g), "score_ci95": list(_ci(g)), "num_scenarios": len(g)}
+            for s, g in sorted(groups.items())}
+
+
+def _ci(results: Sequence[ScenarioResult]) -> tuple[float, float]:
+    iv = score_interval(results)
+    return iv.low, iv.high
 
 
 def summary(results: Sequence[ScenarioResult], planner: str, mode: str, data: Sequence[str]) -> dict[str, Any]:
@@ -56,15 +76,21 @@ def summary(results: Sequence[ScenarioResult], planner: str, mode: str, data: Se
         return None if isinstance(v, float) and math.isnan(v) else v
 
     ms = [r.planner_ms_p50 for r in results if not math.isnan(r.planner_ms_p50)]
+    ci = score_interval(results)
     return {
         "planner": planner,
         "mode": mode,
         "data": list(data),
         "score": clean(score(results)),
+        "score_ci95": [clean(ci.low), clean(ci.high)],
+        "ci_method": "percentile bootstrap over scenarios, 10000 resamples, seed 0",
         "num_scenarios": len(results),
         "num_planner_failures": sum(r.failure.startswith("planner:") for r in results),
         "metrics": {k: clean(v) for k, v in metric_means(results).items()},
-        "per_type": {t: {k: clean(v) for k, v in d.items()} for t, d in per_type(results).items()},
+        "per_type": {t: {k: clean(v) if not isinstance(v, list) else [clean(x) for x in v] for k, v in d.items()}
+                     for t, d in per_type(results).items()},
+        "per_source": {s: {k: clean(v) if not isinstance(v, list) else [clean(x) for x in v] for k, v in d.items()}
+                       for s, d in per_source(results).items()},
         "planner_step_ms_p50": clean(float(np.median(ms))) if ms else None,
         "machine": f"{platform.machine()} {platform.processor() or ''} python {platform.python_version()}".strip(),
         "per_scenario": [{"id": r.scenario_id, "type": r.scenario_type, "source": r.source, "score": r.score,
@@ -94,14 +120,27 @@ def print_tables(results: Sequence[ScenarioResult], title: str, console: Console
     table.add_column("scenario type")
     table.add_column("n", justify="right")
     table.add_column("Score", justify="right")
+    table.add_column("95 % CI", justify="right")
     for m in CLS_METRICS:
         table.add_column(SHORT[m], justify="right")
-    rows = [("[b]all[/b]", {"score": score(results), "num_scenarios": len(results), **metric_means(results)})]
+    overall = {"score": score(results), "score_ci95": list(_ci(results)), "num_scenarios": len(results),
+               **metric_means(results)}
+    rows: list[tuple[str, dict[str, Any]]] = [("[b]all[/b]", overall)]
     rows += list(per_type(results).items())
     for name, d in rows:
-        table.add_row(name, str(int(d["num_scenarios"])), f"{d['score']:.2f}",
+        lo, hi = d["score_ci95"]
+        table.add_row(name, str(int(d["num_scenarios"])), f"{d['score']:.2f}", f"{lo:.1f}-{hi:.1f}",
                       *(f"{100 * d[m]:.1f}" if not math.isnan(d[m]) else "-" for m in CLS_METRICS))
     console.print(table)
+    sources = per_source(results)
+    if len(sources) > 1:
+        by_src = Table(title="per source")
+        for col in ("source", "n", "Score", "95 % CI"):
+            by_src.add_column(col, justify="left" if col == "source" else "right")
+        for name, d in sources.items():
+            lo, hi = d["score_ci95"]
+            by_src.add_row(name, str(d["num_scenarios"]), f"{d['score']:.2f}", f"{lo:.1f}-{hi:.1f}")
+        console.print(by_src)
     failed = [r for r in results if r.score < 1e-9]
     if failed:
         worst = Table(title=f"scenarios scoring 0 ({len(failed)})")
