@@ -163,7 +163,8 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--minutes", type=float, default=2.0, help="minutes of SUMO traffic per network")
     p.add_argument("--epochs", type=int, default=8, help="training epochs of the tiny planner")
     p.add_argument("--max-scenarios", type=int, default=6, help="closed-loop scenarios per planner and mode")
-    p.add_argument("--workers", type=int, default=1, help="> 1 evaluates on a local Ray")
+    p.add_argument("--workers", type=int, default=2,
+                   help="processes for SUMO and the feature cache; > 1 also evaluates on a local Ray")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func="diffplan.commands.demo:demo_cmd")
 

@@ -9,12 +9,13 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from diffplan.errors import DataError
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.report import summary
-from diffplan.evaluation.runner import ScenarioResult, evaluate
+from diffplan.evaluation.runner import ScenarioResult, evaluate, evaluate_grid
 from diffplan.evaluation.split import hard_split, read_split, write_split
 from diffplan.sim.simulator import SimConfig
 from tests.scenes import road_scenario
@@ -38,6 +39,20 @@ def test_log_replay_scores_and_zeroes_the_logged_collision() -> None:
 def test_idm_avoids_the_stopped_car_that_the_log_hits() -> None:
     res = evaluate(scenarios(), PlannerSpec("idm"), SimConfig(), progress=False)
     assert {r.scenario_id: r.metrics["no_ego_at_fault_collisions"] for r in res}["crash"] == 1.0
+
+
+def test_a_broken_scenario_fails_alone_and_the_grid_equals_separate_runs() -> None:
+    good = scenarios()
+    x = good[0].tracks.x.copy()
+    x[good[0].ego_index, 100] = np.nan  # the expert's future, at a valid step
+    bad = replace(good[0], id="bad", tracks=replace(good[0].tracks, x=x))
+    runs = [(PlannerSpec("idm"), SimConfig()), (PlannerSpec("log-replay"), SimConfig(mode="reactive"))]
+    grid = evaluate_grid([bad, *good], runs, progress=False)
+    for row in grid:
+        assert row[0].scenario_id == "bad" and row[0].score == 0.0 and "non-finite x" in row[0].failure
+    for (spec, cfg), row in zip(runs, grid):
+        assert [(r.scenario_id, r.score, r.metrics) for r in row[1:]] == [
+            (r.scenario_id, r.score, r.metrics) for r in evaluate(good, spec, cfg, progress=False)]
 
 
 def test_summary_has_the_documented_keys() -> None:

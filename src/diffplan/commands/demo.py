@@ -22,7 +22,7 @@ from rich.console import Console
 
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.report import SHORT, metric_means, score, wide_console
-from diffplan.evaluation.runner import ScenarioResult, evaluate, evaluate_scenario
+from diffplan.evaluation.runner import ScenarioResult, evaluate_grid, evaluate_scenario
 from diffplan.evaluation.scenarios import round_robin, validation_scenarios
 from diffplan.metrics import CLS_METRICS
 from diffplan.sim.simulator import SimConfig
@@ -37,18 +37,32 @@ def _stage(console: Console, text: str) -> float:
     return time.perf_counter()
 
 
-def _generate(out: Path, minutes: float, console: Console) -> list[Path]:
+def _generate_one(job: tuple[str, Path, float, int]) -> Path:
     from diffplan.scenario import sumo_gen
 
-    paths = []
+    network, out, minutes, seed = job
+    return sumo_gen.generate(network, out, minutes=minutes, seed=seed)
+
+
+def _generate(out: Path, minutes: float, console: Console, workers: int) -> list[Path]:
+    """The default recordings, SUMO running in ``workers`` processes (libsumo runs one simulation
+    per process); each recording is deterministic for its seed, so the order does not matter."""
+    jobs = []
     for network, seed in DEFAULT_SUMO:
         target = out / f"{network}_s{seed}"
         if (target / "sumo_log.npz").exists():
             console.print(f"reusing {target}")
         else:
-            sumo_gen.generate(network, out, minutes=minutes, seed=seed)
-            console.print(f"generated {target}")
-        paths.append(target)
+            jobs.append((network, out, minutes, seed))
+    if workers > 1 and len(jobs) > 1:
+        import multiprocessing as mp
+
+        with mp.get_context("forkserver").Pool(min(workers, len(jobs))) as pool:
+            for path in pool.imap_unordered(_generate_one, jobs):
+                console.print(f"generated {path}")
+    else:
+        for job in jobs:
+            console.print(f"generated {_generate_one(job)}")
     return [out]
 
 
@@ -87,14 +101,14 @@ def demo_cmd(args: argparse.Namespace) -> int:
         data_note = "Data: " + ", ".join(str(p) for p in data)
     else:
         _stage(console, "1/5 generating SUMO traffic (the embedded default)")
-        data = _generate(out / "data", args.minutes, console)
+        data = _generate(out / "data", args.minutes, console, args.workers)
         data_note = ("Data: SUMO traffic generated on the networks " +
                      ", ".join(f"{n} (seed {s})" for n, s in DEFAULT_SUMO) + f", {args.minutes:g} min each.")
     _stage(console, "2/5 building the feature cache (interaction-aware augmentation)")
     from diffplan.features.dataset import build_dataset
 
     manifest = build_dataset(data, out / "dataset", augment="interaction", radius=50.0,
-                             log=lambda s: console.print(s))
+                             log=lambda s: console.print(s), workers=args.workers)
     console.print(f"{manifest.num_samples} samples; per split {manifest.per_split}")
     _stage(console, "3/5 training the tiny planner")
     from diffplan.training.train import train
@@ -118,10 +132,10 @@ def demo_cmd(args: argparse.Namespace) -> int:
     scenarios = round_robin(validation_scenarios(data, out / "dataset"), args.max_scenarios)
     console.print(f"{len(scenarios)} scenarios: " + ", ".join(sorted({s.metadata.scenario_type for s in scenarios})))
     specs = [PlannerSpec("learned", str(run)), PlannerSpec("idm"), PlannerSpec("pdm-closed")]
-    results: dict[tuple[str, str], list[ScenarioResult]] = {}
-    for mode in ("nonreactive", "reactive"):
-        for spec in specs:
-            results[(spec.name, mode)] = evaluate(scenarios, spec, SimConfig(mode=mode), workers=args.workers)
+    runs = [(spec, SimConfig(mode=mode)) for mode in ("nonreactive", "reactive") for spec in specs]
+    grid = evaluate_grid(scenarios, runs, workers=args.workers)
+    results: dict[tuple[str, str], list[ScenarioResult]] = {
+        (spec.name, str(cfg.mode)): row for (spec, cfg), row in zip(runs, grid)}
     _stage(console, "5/5 report")
     rows = _table_rows(results)
     from rich.table import Table

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.metrics import CLS_METRICS, ScenarioScore, score_log
-from diffplan.scenario.datatypes import Scenario
+from diffplan.scenario.datatypes import DataValidationError, Scenario
 from diffplan.sim.simulator import RunResult, SimConfig, run_scenario
 
 
@@ -48,7 +48,9 @@ class ScenarioResult:
 
 
 def evaluate_scenario(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> tuple[ScenarioResult, RunResult]:
-    """Simulate and score one scenario; a planner failure scores 0 with its reason."""
+    """Simulate and score one scenario; a planner failure scores 0 with its reason. An invalid
+    scenario raises DataValidationError (``evaluate`` records it as that scenario's failure)."""
+    scenario.validate()
     planner = build_planner(spec, scenario)
     try:
         run = run_scenario(scenario, planner, cfg)
@@ -63,14 +65,27 @@ def evaluate_scenario(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> 
         result = ScenarioResult(scenario.id, meta.scenario_type, meta.source, 0.0, dict.fromkeys(CLS_METRICS),
                                 f"planner: {run.failure}", {"planner": run.failure}, p50, p99, len(ms), mean)
         return result, run
-    score: ScenarioScore = score_log(run.log)
+    try:
+        score: ScenarioScore = score_log(run.log)
+    except (ValueError, FloatingPointError, IndexError, DataValidationError) as exc:
+        # a log the metrics cannot score (e.g. a NaN in the expert's future at a valid step) fails this
+        # scenario with its reason; the other scenarios of the evaluation go on
+        why = f"{type(exc).__name__}: {exc}"
+        result = ScenarioResult(scenario.id, meta.scenario_type, meta.source, 0.0, dict.fromkeys(CLS_METRICS),
+                                f"metrics: {why}", {"metrics": why}, p50, p99, len(ms), mean)
+        return result, run
     result = ScenarioResult(scenario.id, meta.scenario_type, meta.source, float(score.score),
                             dict(score.metric_scores), score.failure, dict(score.failures), p50, p99, len(ms), mean)
     return result, run
 
 
 def _evaluate_only(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> ScenarioResult:
-    return evaluate_scenario(scenario, spec, cfg)[0]
+    try:
+        return evaluate_scenario(scenario, spec, cfg)[0]
+    except DataValidationError as exc:
+        meta = scenario.metadata
+        return ScenarioResult(scenario.id, meta.scenario_type, meta.source, 0.0, dict.fromkeys(CLS_METRICS),
+                              f"scenario: invalid ({exc})", {"scenario": str(exc)})
 
 
 @lru_cache(maxsize=1)
@@ -119,28 +134,36 @@ def evaluate(scenarios: Sequence[Scenario], spec: PlannerSpec, cfg: SimConfig, w
              ray_address: str | None = None, progress: bool = True,
              on_result: Callable[[ScenarioResult], None] | None = None) -> list[ScenarioResult]:
     """Results in the order of ``scenarios``."""
-    desc = f"{spec.name} {cfg.mode}"
-    if workers <= 1 and not ray_address:
-        out = []
-        for scn in tqdm(scenarios, desc=desc, disable=not progress, unit="scn"):
-            res = _evaluate_only(scn, spec, cfg)
-            out.append(res)
+    return evaluate_grid(scenarios, [(spec, cfg)], workers, ray_address, progress, on_result)[0]
+
+
+def evaluate_grid(scenarios: Sequence[Scenario], runs: Sequence[tuple[PlannerSpec, SimConfig]], workers: int = 1,
+                  ray_address: str | None = None, progress: bool = True,
+                  on_result: Callable[[ScenarioResult], None] | None = None) -> list[list[ScenarioResult]]:
+    """Every (planner, config) of ``runs`` on every scenario, in one Ray runtime when ``workers > 1``
+    (started once, not once per planner): per run, the results in the order of ``scenarios``."""
+    tasks = [(k, i) for k in range(len(runs)) for i in range(len(scenarios))]
+    results: list[list[ScenarioResult | None]] = [[None] * len(scenarios) for _ in runs]
+    desc = runs[0][0].name + f" {runs[0][1].mode}" if len(runs) == 1 else f"{len(runs)} planner runs"
+    with tqdm(total=len(tasks), desc=desc, disable=not progress, unit="scn") as bar:
+        def done(k: int, i: int, res: ScenarioResult) -> None:
+            results[k][i] = res
             if on_result:
                 on_result(res)
-        return out
-    with local_ray(workers, ray_address) as ray:
-        remote = ray.remote(num_cpus=1)(_evaluate_only)
-        spec_ref, cfg_ref = ray.put(spec), ray.put(cfg)
-        pending = {remote.remote(ray.put(s), spec_ref, cfg_ref): i for i, s in enumerate(scenarios)}
-        results: list[ScenarioResult | None] = [None] * len(scenarios)
-        with tqdm(total=len(scenarios), desc=desc, disable=not progress, unit="scn") as bar:
-            waiting = list(pending)
-            while waiting:
-                done, waiting = ray.wait(waiting, num_returns=1)
-                for ref in done:
-                    res = ray.get(ref)
-                    results[pending[ref]] = res
-                    if on_result:
-                        on_result(res)
-                    bar.update(1)
-        return [r for r in results if r is not None]
+            bar.update(1)
+
+        if workers <= 1 and not ray_address:
+            for k, i in tasks:
+                done(k, i, _evaluate_only(scenarios[i], *runs[k]))
+        else:
+            with local_ray(workers, ray_address) as ray:
+                remote = ray.remote(num_cpus=1)(_evaluate_only)
+                scn_refs = [ray.put(s) for s in scenarios]
+                run_refs = [(ray.put(spec), ray.put(cfg)) for spec, cfg in runs]
+                pending = {remote.remote(scn_refs[i], *run_refs[k]): (k, i) for k, i in tasks}
+                waiting = list(pending)
+                while waiting:
+                    finished, waiting = ray.wait(waiting, num_returns=1)
+                    for ref in finished:
+                        done(*pending[ref], ray.get(ref))
+    return [[r for r in row if r is not None] for row in results]
