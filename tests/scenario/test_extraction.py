@@ -128,3 +128,22 @@ def test_a_window_whose_expert_leaves_the_mapped_road_is_no_scenario() -> None:
     # the check can be switched off
     off = ExtractionConfig(max_off_map_m=None)
     assert cut_window(log(tracks_from([(10 * t, np.full(T, -1.5))])), "a0", 0, off) is not None
+
+
+def test_window_search_reads_each_window_not_the_whole_log() -> None:
+    """Per window, only that window's speeds are computed (recomputing the whole log's (N, T)
+    speeds for every window made the search quadratic: a 10^6-row log took minutes)."""
+    from tests.features.hand_scenes import log_of, straight, tracks
+
+    class WholeLogSpeedForbidden(AgentTracks):
+        @property
+        def speed(self) -> np.ndarray:  # type: ignore[override]
+            raise AssertionError("the whole log's speeds were computed")
+
+    log = log_of(tracks([straight(0, 3.5 * k, 10.0, steps=1000) for k in range(5)]))
+    guarded = replace(log, tracks=WholeLogSpeedForbidden(**{f: getattr(log.tracks, f) for f in (
+        "ids", "types", "x", "y", "heading", "vx", "vy", "length", "width", "valid")}))
+    cfg = ExtractionConfig(max_speed_mps=100.0)
+    assert ego_windows(guarded, cfg) == ego_windows(log, cfg)
+    assert len(ego_windows(log, cfg)) == 5 * ((1000 - cfg.window_steps) // cfg.stride_steps + 1)
+    assert log.tracks.speed is log.tracks.speed  # computed once where it is needed whole

@@ -81,9 +81,12 @@ class AgentTracks:
     def num_steps(self) -> int:
         return int(self.x.shape[1])
 
-    @property
+    @cached_property
     def speed(self) -> NDArray[np.float64]:
-        return np.hypot(self.vx, self.vy)
+        """(N, T) |v|, computed once (window extraction reads it per track and window)."""
+        speed = np.hypot(self.vx, self.vy)
+        speed.flags.writeable = False
+        return speed
 
     @cached_property
     def index(self) -> dict[str, int]:

@@ -69,7 +69,7 @@ def _plausible(log: Scenario, row: int, start: int, stop: int, cfg: ExtractionCo
     x, y = tr.x[row, start:stop], tr.y[row, start:stop]
     steps = np.hypot(np.diff(x), np.diff(y))
     travel = float(steps.sum())
-    speed = tr.speed[row, start:stop]
+    speed = np.hypot(tr.vx[row, start:stop], tr.vy[row, start:stop])
     accel = np.abs(speed[5:] - speed[:-5]) / 0.5
     turn = np.abs(wrap_angle(np.diff(tr.heading[row, start:stop])))
     return (travel >= cfg.min_travel_m and float(steps.max(initial=0.0)) <= cfg.max_step_jump_m
@@ -169,7 +169,7 @@ def scenario_tags(scn: Scenario, horizon_steps: int = 80) -> set[str]:
     end = min(scn.num_steps, c + horizon_steps + 1)
     xy = np.stack([tr.x[row, c:end], tr.y[row, c:end]], axis=-1)
     heading = tr.heading[row, c:end]
-    speed = tr.speed[row, c:end]
+    speed = np.hypot(tr.vx[row, c:end], tr.vy[row, c:end])
     lanes = match_path(scn.map, xy, heading)
     tags = {"nominal"}
     if _at_red_light(scn, lanes, speed):
