@@ -15,8 +15,8 @@ import shapely
 
 from diffplan.errors import DataError, UnsafePickleError
 from diffplan.geometry import wrap_angle
-from diffplan.scenario.datatypes import AgentType, Scenario
-from diffplan.scenario.loaders import get_loader
+from diffplan.scenario.datatypes import AgentType, LaneKind, Scenario
+from diffplan.scenario.loaders import find_recordings, get_loader
 from diffplan.scenario.loaders import scenarionet as sn
 from diffplan.scenario.loaders.safe_pickle import safe_load
 
@@ -38,7 +38,8 @@ def scenes(data_root: Path) -> list[tuple[Path, dict[str, Any], Scenario]]:
 
 def test_all_eight_scenes_load_through_the_registry(data_root: Path, scenes: list[Any]) -> None:
     assert len(scenes) == 8
-    assert get_loader("nuscenes") is sn
+    assert get_loader("scenarionet") is sn and get_loader("nuscenes") is sn  # the old name is an alias
+    assert [r for _, r in find_recordings(data_root / "nuscenes-mini", "nuscenes")] == [f for f, _, _ in scenes]
     assert sn.find_recordings(scenes[0][0]) == [scenes[0][0]]
     for _, raw, s in scenes:
         assert s.current_step == 0 and s.route == ()
@@ -304,8 +305,10 @@ def test_malformed_state_and_map(tmp_path: Path) -> None:
     scene["map_features"]["mid"]["polyline"] = np.zeros((4, 3))
     assert _error(tmp_path, scene).field == "map_features[mid].polyline"
     scene = _scene()
-    scene["metadata"]["dataset"] = "waymo"
-    assert _error(tmp_path, scene).field == "metadata.dataset"
+    scene["metadata"]["dataset"] = "kitti"
+    err = _error(tmp_path, scene)
+    assert (err.field, err.value) == ("metadata.dataset", "kitti") and "waymo" in err.reason
+    assert "\n" not in str(err)
 
 
 def test_hostile_and_truncated_files(tmp_path: Path, data_root: Path) -> None:
@@ -326,3 +329,214 @@ def test_hostile_and_truncated_files(tmp_path: Path, data_root: Path) -> None:
     with pytest.raises(DataError) as info:
         sn.load_recording(cut)
     assert info.value.field == "pickle"
+
+
+def test_time_axis_jitter_is_snapped_and_large_steps_refused(tmp_path: Path) -> None:
+    scene = _scene(t=4)
+    scene["metadata"]["ts"] = np.array([0.0, 0.0989, 0.2106, 0.3])  # Waymo-like jitter (<= 11 ms)
+    s = sn.load_recording(_dump(tmp_path, scene))
+    np.testing.assert_allclose(s.timestamps, [0.0, 0.1, 0.2, 0.3])
+    scene["metadata"]["ts"] = np.array([0.0, 0.1, 0.3, 0.4])
+    err = _error(tmp_path, scene)
+    assert err.field == "metadata.ts" and err.value == pytest.approx(0.2)
+
+
+# ---------------------------------------------------------------- Waymo (womd), checked against the raw dicts
+
+WAYMO_IDS = {"dd0c8c27": 198, "6f85f27e": 197, "250011f4": 198, "b36a6d0b": 200, "eb4b91b1": 199,
+             "c403d599": 91, "8a346109": 91}  # the README's ids (prefixes), steps measured on the files
+EXPECTED_WAYMO_TYPE = {"VEHICLE": AgentType.VEHICLE, "PEDESTRIAN": AgentType.PEDESTRIAN, "CYCLIST": AgentType.CYCLIST}
+# Waymo's TrafficSignalLaneState names and enum codes -> our GREEN 0 / YELLOW 1 / RED 2 / UNKNOWN 3
+EXPECTED_LIGHT = {"LANE_STATE_UNKNOWN": 3, "LANE_STATE_ARROW_STOP": 2, "LANE_STATE_ARROW_CAUTION": 1,
+                  "LANE_STATE_ARROW_GO": 0, "LANE_STATE_STOP": 2, "LANE_STATE_CAUTION": 1, "LANE_STATE_GO": 0,
+                  "LANE_STATE_FLASHING_STOP": 2, "LANE_STATE_FLASHING_CAUTION": 1, None: 3}
+EXPECTED_CODE = dict(enumerate([3, 2, 1, 0, 2, 1, 0, 2, 1]))
+
+
+@pytest.fixture(scope="module")
+def waymo(data_root: Path) -> list[tuple[Path, dict[str, Any], Scenario]]:
+    out = []
+    for f in find_recordings(data_root / "womd", "scenarionet"):
+        raw = safe_load(f[1])
+        assert isinstance(raw, dict)
+        out.append((f[1], raw, get_loader(f[0]).load_recording(f[1])))
+    return out
+
+
+def _raw_lanes(raw: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {k: v for k, v in raw["map_features"].items() if v["type"].startswith("LANE_") and len(v["polyline"]) >= 2}
+
+
+def test_waymo_ids_steps_and_sources(waymo: list[Any]) -> None:
+    assert len(waymo) == 7
+    seen = {}
+    for f, raw, s in waymo:
+        assert s.id == raw["id"] == raw["metadata"]["scenario_id"] and s.id in f.name
+        assert s.metadata.source == "waymo" and s.metadata.recording == s.id
+        assert "Waymo" in s.metadata.licence
+        assert s.num_steps == raw["length"] == len(raw["metadata"]["ts"])
+        np.testing.assert_allclose(s.timestamps, np.arange(s.num_steps) * 0.1)
+        assert np.abs(s.timestamps - raw["metadata"]["ts"]).max() < 0.06  # Waymo's clock drifts 48 ms in 20 s
+        seen[s.id[:8]] = s.num_steps
+    assert seen == WAYMO_IDS
+
+
+def test_waymo_tracks_types_and_ego(waymo: list[Any]) -> None:
+    for f, raw, s in waymo:
+        assert s.tracks.num_agents == len(raw["tracks"]), f.name
+        assert 33 <= s.tracks.num_agents <= 182
+        assert set(s.tracks.ids) == set(raw["tracks"])
+        assert Counter(AgentType(t) for t in s.tracks.types) == Counter(
+            EXPECTED_WAYMO_TYPE[t["type"]] for t in raw["tracks"].values())
+        assert s.ego_id == raw["metadata"]["sdc_id"]
+        e, state = s.ego_index, raw["tracks"][s.ego_id]["state"]
+        valid = state["valid"] > 0
+        np.testing.assert_array_equal(s.tracks.valid[e], valid)
+        np.testing.assert_allclose(s.tracks.x[e][valid], state["position"][valid, 0], rtol=0, atol=1e-4)
+        # box centres as stored, size not swapped: Waymo's ego is 5.29 m long, 2.33 m wide
+        size = state["size"] if "size" in state else np.stack([np.ravel(state["length"]), np.ravel(state["width"])], 1)
+        np.testing.assert_allclose(s.tracks.length[e][valid], size[valid, 0], rtol=1e-6)
+        np.testing.assert_allclose(s.tracks.width[e][valid], size[valid, 1], rtol=1e-6)
+        assert np.median(s.tracks.length[e][valid]) > np.median(s.tracks.width[e][valid])
+
+
+def test_waymo_lanes_carry_the_stored_topology(waymo: list[Any]) -> None:
+    for f, raw, s in waymo:
+        raw_lanes = _raw_lanes(raw)
+        lanes = s.map.lanes
+        assert set(lanes) == set(raw_lanes), f.name
+        with_topology = [k for k, v in raw_lanes.items() if len(v["entry_lanes"]) or len(v["exit_lanes"])]
+        assert sum(bool(ln.successors or ln.predecessors) for ln in lanes.values()) == len(with_topology), f.name
+        assert len(with_topology) >= 0.75 * len(lanes)
+        stubs = set(raw["map_features"]) - set(raw_lanes)
+        for lid, feat in raw_lanes.items():
+            exits = [str(x) for x in feat["exit_lanes"]]
+            if not set(exits) & stubs:
+                assert lanes[lid].successors == tuple(exits), (f.name, lid)
+            else:
+                assert set(exits) - stubs <= set(lanes[lid].successors)
+            # a neighbour beside two index ranges is listed twice
+            left = list(dict.fromkeys(n["feature_id"] for n in feat["left_neighbor"] if n["feature_id"] in raw_lanes))
+            right = list(dict.fromkeys(n["feature_id"] for n in feat["right_neighbor"]
+                                       if n["feature_id"] in raw_lanes))
+            assert lanes[lid].left_neighbors == tuple(left) and lanes[lid].right_neighbors == tuple(right)
+            assert lanes[lid].kind == (LaneKind.BIKE if feat["type"] == "LANE_BIKE_LANE" else LaneKind.VEHICLE)
+            mph = float(feat["speed_limit_mph"])
+            if mph > 0:
+                assert lanes[lid].speed_limit == pytest.approx(mph * 0.44704, rel=1e-4)
+            else:
+                assert np.isnan(lanes[lid].speed_limit)
+
+
+def test_waymo_lane_widths_follow_the_boundaries(waymo: list[Any]) -> None:
+    for f, _, s in waymo:
+        widths = np.concatenate([np.linalg.norm(ln.left_boundary - ln.right_boundary, axis=1)
+                                 for ln in s.map.lanes.values()])
+        lo, hi = sn.HALF_WIDTH_RANGE
+        assert widths.min() >= 2 * lo - 1e-6 and widths.max() <= 2 * hi + 1e-6
+        assert 3.0 <= np.median(widths) <= 4.2, f.name
+
+
+def test_waymo_traffic_lights_crosswalks_and_area(waymo: list[Any]) -> None:
+    lit = 0
+    for f, raw, s in waymo:
+        signals = raw["dynamic_map_states"]
+        lanes = {str(v["lane"]) if v.get("lane") is not None else k for k, v in signals.items()} & set(s.map.lanes)
+        assert set(s.traffic_lights.lane_ids) == lanes, f.name
+        lit += bool(lanes)
+        for k, v in signals.items():
+            lane = str(v["lane"]) if v.get("lane") is not None else k
+            if lane not in s.map.lanes:
+                continue  # a signal on a lane outside the map is dropped
+            row = s.traffic_lights.lane_ids.index(lane)
+            states = v["state"]["object_state"]
+            expected = [EXPECTED_CODE[int(c)] for c in states] if isinstance(states, np.ndarray) else [
+                EXPECTED_LIGHT[c] for c in states]
+            np.testing.assert_array_equal(s.traffic_lights.states[row], expected)
+        crosswalks = [v for v in raw["map_features"].values() if v["type"] in ("CROSSWALK", "CROSS_WALK")]
+        assert len(s.map.crosswalks) == len(crosswalks)
+        e = s.ego_index
+        v = s.tracks.valid[e]
+        assert shapely.contains_xy(s.map.drivable_area, s.tracks.x[e][v], s.tracks.y[e][v]).mean() >= 0.97, f.name
+    assert lit == 6  # the README: traffic-light states in 6 of the 7 files
+
+
+def test_waymo_junction_lanes(waymo: list[Any]) -> None:
+    for f, raw, s in waymo:
+        flagged = {k for k, v in _raw_lanes(raw).items() if v.get("interpolating")}
+        mine = {k for k, ln in s.map.lanes.items() if ln.is_intersection}
+        if flagged:
+            assert mine == flagged, f.name
+        else:  # MetaDrive 0.3 conversions: lanes crossing unrelated lanes
+            assert 0.1 * len(s.map.lanes) <= len(mine) <= 0.5 * len(s.map.lanes), f.name
+
+
+def _waymo_scene() -> dict[str, Any]:
+    scene = _scene(t=3)
+    scene["metadata"]["dataset"] = "waymo"
+    x = np.stack([np.linspace(0, 30, 31), np.zeros(31), np.zeros(31)], 1)
+
+    def lane(pts: np.ndarray, entry: list[int], exit_: list[int], **kw: Any) -> dict[str, Any]:
+        return {"type": "LANE_SURFACE_STREET", "polyline": pts, "speed_limit_mph": 25.0, "interpolating": False,
+                "entry_lanes": entry, "exit_lanes": exit_, "left_boundaries": [], "right_boundaries": [],
+                "left_neighbor": [], "right_neighbor": [], **kw}
+
+    def bound(fid: str, a: int, b: int) -> dict[str, str]:
+        return {"lane_start_index": str(a), "lane_end_index": str(b), "boundary_type": "UNKNOWN",
+                "boundary_feature_id": fid}
+
+    scene["map_features"] = {
+        "1": lane(x, [], [2], left_boundaries=[bound("10", 0, 30)], right_boundaries=[bound("11", 0, 30)],
+                  left_neighbor=[{"feature_id": "4", "self_start_index": "0", "self_end_index": "30"}]),
+        "2": lane(np.array([[30.0, 0, 0]]), [1], [3]),  # a one-point stub between 1 and 3
+        "3": lane(x + np.array([31.0, 0, 0]), [2], []),
+        "4": lane(x + np.array([0, 3.6, 0]), [], [], right_neighbor=[{"feature_id": "1"}]),
+        "10": {"type": "ROAD_LINE_BROKEN_SINGLE_WHITE", "polyline": np.array([[0, 1.8, 0], [30, 1.8, 0]])},
+        "11": {"type": "ROAD_EDGE_BOUNDARY", "polyline": np.array([[0, -3.0, 0], [30, -3.0, 0]])},
+        "20": {"type": "CROSS_WALK", "polyline": np.array([[5, -2, 0], [8, -2, 0], [8, 2, 0], [5, 2, 0]])},
+    }
+    scene["dynamic_map_states"] = {
+        "1": {"type": "TRAFFIC_LIGHT", "lane": 1, "state": {"object_state": ["LANE_STATE_GO", None,
+                                                                             "LANE_STATE_FLASHING_STOP"]}},
+        "3": {"type": "TRAFFIC_LIGHT", "state": {"object_state": np.array([6, 5, 0], np.int32),
+                                                 "lane": np.array([3, 3, 0], np.int32)}},
+        "99": {"type": "TRAFFIC_LIGHT", "lane": 99, "state": {"object_state": ["LANE_STATE_GO"] * 3}},
+    }
+    return scene
+
+
+def test_hand_made_waymo_scene(tmp_path: Path) -> None:
+    s = sn.load_recording(_dump(tmp_path, _waymo_scene()))
+    lanes = s.map.lanes
+    assert set(lanes) == {"1", "3", "4"}
+    assert lanes["1"].successors == ("3",) and lanes["3"].predecessors == ("1",)  # through the stub
+    assert lanes["1"].left_neighbors == ("4",) and lanes["4"].right_neighbors == ("1",)
+    # left: the road line 1.8 m away; right: the curb 3 m away, capped by the line side's 1.8 m
+    np.testing.assert_allclose(lanes["1"].left_boundary[:, 1], 1.8, atol=1e-9)
+    np.testing.assert_allclose(lanes["1"].right_boundary[:, 1], -1.8, atol=1e-9)
+    np.testing.assert_allclose(lanes["4"].left_boundary[:, 1], 3.6 + sn.WAYMO_LANE_WIDTH / 2, atol=1e-9)
+    assert lanes["1"].speed_limit == pytest.approx(11.176)
+    assert s.metadata.source == "waymo" and len(s.map.crosswalks) == 1
+    assert s.traffic_lights.lane_ids == ("1", "3")  # lane 99 is not in the map
+    np.testing.assert_array_equal(s.traffic_lights.states, [[0, 3, 2], [0, 1, 3]])
+    # Waymo's size is not swapped (only nuScenes' converter swaps the ego's)
+    assert s.tracks.length[s.ego_index, 0] == pytest.approx(1.73)
+
+
+def test_bad_waymo_input(tmp_path: Path) -> None:
+    scene = _waymo_scene()
+    scene["dynamic_map_states"]["1"]["state"]["object_state"][1] = "LANE_STATE_PURPLE"
+    err = _error(tmp_path, scene)
+    assert (err.field, err.value) == ("dynamic_map_states[1].state.object_state[1]", "LANE_STATE_PURPLE")
+    scene = _waymo_scene()
+    scene["dynamic_map_states"]["3"]["state"]["object_state"][0] = 12
+    assert _error(tmp_path, scene).field == "dynamic_map_states[3].state.object_state"
+    scene = _waymo_scene()
+    scene["map_features"]["1"]["speed_limit_mph"] = "fast"
+    assert _error(tmp_path, scene).field == "map_features[1].speed_limit_mph"
+    scene = _waymo_scene()
+    scene["map_features"]["1"]["left_boundaries"][0]["lane_start_index"] = "x"
+    assert _error(tmp_path, scene).field == "map_features[1].left_boundaries[0].lane_start_index"
+    scene = _waymo_scene()
+    scene["map_features"]["1"]["exit_lanes"] = 7
+    assert _error(tmp_path, scene).field == "map_features[1].exit_lanes"
