@@ -72,8 +72,8 @@ def register(spec: LoaderSpec) -> None:
 for _spec in (
     LoaderSpec("tafbw", "diffplan.scenario.loaders.tafbw", _detect_tafbw,
                "TAF-BW / INTERACTION CSV tracks + Lanelet2 .osm map (+ signal phases and KML)"),
-    LoaderSpec("nuscenes", "diffplan.scenario.loaders.scenarionet", _detect_scenarionet,
-               "ScenarioNet pickles (nuScenes), read through a restricted unpickler"),
+    LoaderSpec("scenarionet", "diffplan.scenario.loaders.scenarionet", _detect_scenarionet,
+               "ScenarioNet pickles (nuScenes, Waymo, ...), read through a restricted unpickler"),
     LoaderSpec("av2-forecasting", "diffplan.scenario.loaders.av2", _detect_av2_forecasting,
                "Argoverse 2 motion-forecasting parquet + map JSON"),
     LoaderSpec("av2-sensor", "diffplan.scenario.loaders.av2_sensor", _detect_av2_sensor,
@@ -84,11 +84,20 @@ for _spec in (
     register(_spec)
 
 
+ALIASES = {"nuscenes": "scenarionet"}  #: older format names still accepted by --format
+
+
 def loader_names() -> list[str]:
     return list(_REGISTRY)
 
 
+def canonical_format(name: str) -> str:
+    """The registry name of a format name or alias (unknown names pass through unchanged)."""
+    return ALIASES.get(name, name)
+
+
 def get_loader(name: str) -> LoaderModule:
+    name = canonical_format(name)
     if name not in _REGISTRY:
         raise DataError("<format>", "format", name, f"unknown format; known: {', '.join(_REGISTRY)}")
     return cast(LoaderModule, importlib.import_module(_REGISTRY[name].module))
@@ -105,7 +114,7 @@ def detect_formats(path: Path) -> list[str]:
 def find_recordings(path: Path, fmt: str | None = None) -> list[tuple[str, Path]]:
     """(format, recording path) for every recording under ``path``, in a stable order."""
     path = Path(path)
-    formats = [fmt] if fmt else detect_formats(path)
+    formats = [canonical_format(fmt)] if fmt else detect_formats(path)
     if not formats:
         raise DataError(path, "format", "?", "no known data format found; pass --format "
                         f"({', '.join(_REGISTRY)})")
