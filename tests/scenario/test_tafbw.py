@@ -11,6 +11,7 @@ import csv
 import math
 import re
 import shutil
+import time
 import xml.etree.ElementTree as ET
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -541,3 +542,54 @@ def test_hand_made_map_kinds_topology_crosswalk_and_area(tmp_path: Path) -> None
     assert shapely.Polygon(crosswalk).area == pytest.approx(4 * 3, rel=0.02)
     (parking,) = loaded.lane_map.drivable_areas
     assert parking.area == pytest.approx(100, rel=0.02)
+
+
+# ---------------------------------------------------------------- format variants and hostile values
+
+def test_start_time_without_zero_padding_is_read(root: Path, tmp_path: Path) -> None:
+    path = _copy(root, tmp_path, REC_2018)
+    _edit(path.with_name("meta_data.csv"), "2018-05-02,Wed,12:55:16.370", "2018-5-2,Wed,12:5:6.37")
+    sc = tafbw.load_recording(path)
+    assert sc.metadata.start_time == "2018-05-02T12:05:06.370+02:00"
+
+
+def test_bad_start_time_is_refused(root: Path, tmp_path: Path) -> None:
+    path = _copy(root, tmp_path, REC_2018)
+    _edit(path.with_name("meta_data.csv"), "12:55:16.370", "12:61:16.370")
+    _expect(path, "meta_data.csv", "date/startTime", "12:61:16.370")
+
+
+def test_invalid_utf8_is_a_one_line_error(root: Path, tmp_path: Path) -> None:
+    path = _copy(root, tmp_path, REC_2018)
+    data = path.read_bytes()
+    cut = data.index(b"\n191,1023,300,Car,") + 1
+    path.write_bytes(data[:cut] + b"191,1023,300,C\xff\xfer," + data[cut + len(b"191,1023,300,Car,"):])
+    with pytest.raises(DataError) as err:
+        tafbw.load_recording(path)
+    assert err.value.path == str(path) and err.value.field == "line 5"
+    assert "UTF-8" in err.value.reason and "\n" not in str(err.value)
+
+
+def test_invalid_utf8_in_signal_phases(root: Path, tmp_path: Path) -> None:
+    path = _copy(root, tmp_path, REC_2020)
+    signals = path.with_name("signal_phases_000.csv")
+    lines = signals.read_bytes().split(b"\n")
+    lines[3] = lines[3].replace(b"_", b"\xc3(", 1)
+    signals.write_bytes(b"\n".join(lines))
+    with pytest.raises(DataError) as err:
+        tafbw.load_recording(path)
+    assert err.value.path == str(signals) and err.value.field == "line 4" and "UTF-8" in err.value.reason
+
+
+def test_far_timestamp_is_refused_without_allocating(root: Path, tmp_path: Path) -> None:
+    path = _copy(root, tmp_path, REC_2018)
+    _edit(path, "191,1023,300,Car", "191,1023,1000000000,Car")
+    start = time.perf_counter()
+    _expect(path, str(path), "timestamp_ms=1000000000", "line 5", "span")
+    assert time.perf_counter() - start < 2.0
+
+
+def test_negative_timestamp_is_refused(root: Path, tmp_path: Path) -> None:
+    path = _copy(root, tmp_path, REC_2018)
+    _edit(path, "191,1020,100,Car", "191,1020,-100,Car")
+    _expect(path, str(path), "timestamp_ms=-100", "line 3", "negative")

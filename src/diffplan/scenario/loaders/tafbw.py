@@ -12,7 +12,9 @@ Tracks: ``track_id,frame_id,timestamp_ms,agent_type,x,y,vx,vy,psi_rad,length,wid
 required. Pedestrian files (INTERACTION) have no ``psi_rad,length,width``: their heading comes
 from the motion (below) and their box from ``DEFAULT_SIZES``. Rows are indexed by
 ``timestamp_ms`` onto a 0.1 s grid starting at the first timestamp (``frame_id`` is not used: it
-advances by 2 per step in TAF-BW k733_2020-09-15); ``valid`` marks the steps that have a row.
+advances by 2 per step in TAF-BW k733_2020-09-15); ``valid`` marks the steps that have a row. A
+negative ``timestamp_ms`` (it would shift the whole grid) and a span over ``MAX_DURATION_MS`` (one
+stray row at 10^9 ms would allocate gigabytes) are DataErrors naming the row.
 Track ids are the CSV strings. Agent types are matched case-insensitively against ``AGENT_TYPES``
 ("pedestrian/bicycle", INTERACTION's shared class, is PEDESTRIAN; motorcycles are CYCLIST, as in
 the AV2 loader). Two rows for one track and timestamp (TAF-BW k733_2018-05-02 has 104, with
@@ -38,7 +40,8 @@ and roll back a few centimetres; k733_2020-09-15 has such flips at the stop line
 ``psi_rad`` (pedestrian files) the reference direction is the heading (0 for a track that never moves).
 
 Metadata (``meta_data.csv``, the row whose ``id`` is NNN): location from ``locationId``, start
-time from ``date`` + ``startTime`` + ``timeZone`` (ISO 8601), speed limit ``speedLimit_kmh`` (given
+time from ``date`` + ``startTime`` + ``timeZone`` (ISO 8601; the public release also writes times
+without zero padding, ``11:30:1.698``, and those are read), speed limit ``speedLimit_kmh`` (given
 to every lane, in m/s), map origin ``originLat/originLon``, licence CC BY-NC-SA 4.0. A folder
 without ``meta_data.csv`` is read the INTERACTION way: map origin (0, 0), location = folder name,
 no start time, speed limit or licence. A map whose lanes lie nowhere near the tracks (a wrong
@@ -84,6 +87,7 @@ SOURCE = "tafbw"
 LICENCE = "CC BY-NC-SA 4.0"
 STEP_MS = 100
 GRID_TOLERANCE_MS = 10
+MAX_DURATION_MS = 3_600_000  # 1 h (recordings run minutes): bounds the (tracks, steps) grid in memory
 TRACKS_GLOB = "vehicle_tracks_*.csv"
 TRACK_COLUMNS = ("track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length",
                  "width")
@@ -212,16 +216,25 @@ def _meta_float(path: Path, row: Mapping[str, str], name: str) -> float:
 _TZ = re.compile(r"^(?:GMT|UTC)\s*(?:([+-])(\d{1,2})(?::?(\d{2}))?)?$", re.IGNORECASE)
 
 
+_DATE = re.compile(r"^(\d{4})-(\d{1,2})-(\d{1,2})$")
+_TIME = re.compile(r"^(\d{1,2}):(\d{1,2}):(\d{1,2})(?:\.(\d{1,6}))?$")  # the release writes 11:30:1.698 too
+
+
 def _start_time(path: Path, row: Mapping[str, str]) -> str:
     m = _TZ.match(row["timeZone"].strip())
     if m is None:
         raise DataError(path, "timeZone", row["timeZone"], "expected GMT or UTC with an optional offset, e.g. GMT+2")
     sign, hours, minutes = m.groups()
     offset = timedelta(hours=int(hours or 0), minutes=int(minutes or 0)) * (-1 if sign == "-" else 1)
+    d, t = _DATE.match(row["date"].strip()), _TIME.match(row["startTime"].strip())
     try:
-        start = datetime.fromisoformat(f"{row['date'].strip()}T{row['startTime'].strip()}")
+        if d is None or t is None:
+            raise ValueError
+        micro = int((t[4] or "0").ljust(6, "0"))  # ".698" is 698 ms, whatever the padding of the seconds
+        start = datetime(int(d[1]), int(d[2]), int(d[3]), int(t[1]), int(t[2]), int(t[3]), micro)
     except ValueError:
-        raise DataError(path, "date/startTime", f"{row['date']} {row['startTime']}", "not a date and time") from None
+        raise DataError(path, "date/startTime", f"{row['date']} {row['startTime']}",
+                        "not a date (YYYY-M-D) and time (H:M:S[.fff])") from None
     return start.replace(tzinfo=timezone(offset)).isoformat(timespec="milliseconds")
 
 
@@ -279,7 +292,14 @@ def _agent_types(rows: _Rows) -> NDArray[np.int8]:
 
 def _grid_steps(rows: _Rows) -> tuple[NDArray[np.int64], int]:
     ts = rows.columns["timestamp_ms"]
+    if (ts < 0).any():
+        i = int(np.argmax(ts < 0))
+        raise _fail(rows, i, "timestamp_ms", int(ts[i]), "negative: times count from the recording's start")
     t0 = int(ts.min())
+    if int(ts.max()) - t0 > MAX_DURATION_MS:
+        i = int(np.argmax(ts))
+        raise _fail(rows, i, "timestamp_ms", int(ts[i]), f"the recording would span {(int(ts[i]) - t0) / 1000:.0f} s "
+                    f"(at most {MAX_DURATION_MS // 1000} s): a timestamp far outside the recording?")
     steps = np.round((ts - t0) / STEP_MS).astype(np.int64)
     off = np.abs(ts - t0 - steps * STEP_MS) > GRID_TOLERANCE_MS
     if off.any():

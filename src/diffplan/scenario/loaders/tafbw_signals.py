@@ -280,10 +280,13 @@ def read_csv_table(path: Path, kinds: Mapping[str, str], optional: Collection[st
 
     path = Path(path)
     try:
-        with path.open(newline="") as f:
-            header = next(csv.reader(f), [])
-    except (OSError, UnicodeDecodeError) as e:
-        raise DataError(path, "file", str(path), f"cannot read: {e}") from None
+        with path.open("rb") as f:  # one line only: a text reader would decode (and fail on) a whole block
+            first = f.readline()
+        header = next(csv.reader([first.decode("utf-8")]), [])
+    except OSError as e:
+        raise DataError(path, "file", str(path), f"cannot read: {e.strerror or e}") from None
+    except UnicodeDecodeError as e:
+        raise DataError(path, "line 1", first[:80], f"not valid UTF-8 at byte {e.start}") from None
     names = [h.strip() for h in header]
     for name in kinds:
         if name not in names and name not in optional:
@@ -302,9 +305,15 @@ def read_csv_table(path: Path, kinds: Mapping[str, str], optional: Collection[st
 
 
 def _row_error(path: Path, num_fields: int) -> DataError | None:
-    """The first line whose field count differs from the header's (the error path only)."""
-    with path.open(newline="") as f:
-        for line, row in enumerate(csv.reader(f), start=1):
+    """The first line that is not UTF-8 or whose field count differs from the header's (the error path only)."""
+    with path.open("rb") as f:
+        for line, raw in enumerate(f, start=1):
+            try:
+                text = raw.decode("utf-8")
+            except UnicodeDecodeError as e:
+                return DataError(path, f"line {line}", raw[max(0, e.start - 20):e.end + 20],
+                                 f"not valid UTF-8 at byte {e.start} of the line")
+            row = next(csv.reader([text]), [])
             if row and len(row) != num_fields:
                 hint = " (truncated file?)" if len(row) < num_fields else ""
                 return DataError(path, f"line {line}", ",".join(row),
