@@ -62,6 +62,10 @@ def _detect_sumo(p: Path) -> bool:
     return _has(p, "sumo_log.npz")
 
 
+def _detect_commonroad(p: Path) -> bool:
+    return _has(p, "*.cr.xml.gz") or _has(p, "*.cr.xml")
+
+
 _REGISTRY: dict[str, LoaderSpec] = {}
 
 
@@ -80,6 +84,8 @@ for _spec in (
                "Argoverse 2 sensor-log annotations + ego poses + map JSON"),
     LoaderSpec("sumo", "diffplan.scenario.loaders.sumo", _detect_sumo,
                "SUMO traffic logged by `diffplan data generate-sumo`"),
+    LoaderSpec("commonroad", "diffplan.scenario.loaders.commonroad", _detect_commonroad,
+               "CommonRoad 2020a scenario windows (SinD, highD, exiD) + solutions, via commonroad-io"),
 ):
     register(_spec)
 
