@@ -17,6 +17,10 @@ $(STAMP): pyproject.toml constraints.txt
 	# Theseus is only the reference our optimizer is checked against. Its sdist imports torch
 	# in setup.py, so it cannot build in an isolated env; its CHOLMOD extra is not needed.
 	$(PIP) install --no-build-isolation --no-deps theseus-ai==0.2.3
+	# commonroad-io (the CommonRoad loader) pins protobuf==3.20.2, which ray's protobuf 7 rules out;
+	# only its protobuf reader needs protobuf and we import its XML reader alone. Its other
+	# requirements come with the `commonroad` extra. `pip check` reports that one pin (expected).
+	$(PIP) install --no-deps -c constraints.txt commonroad-io==2026.1
 	touch $(STAMP)
 
 venv: $(STAMP)
