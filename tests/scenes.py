@@ -46,7 +46,7 @@ def constant_velocity_tracks(starts: list[tuple[float, float, float, float]], st
     t = np.arange(steps) * 0.1
     x = np.array([x0 + v * np.cos(h) * t for x0, _, h, v in starts])
     y = np.array([y0 + v * np.sin(h) * t for _, y0, h, v in starts])
-    heading = np.array([np.full(steps, h) for _, _, h, _ in starts])
+    heading = np.array([np.full(steps, float(h)) for _, _, h, _ in starts])
     vx = np.array([np.full(steps, v * np.cos(h)) for _, _, h, v in starts])
     vy = np.array([np.full(steps, v * np.sin(h)) for _, _, h, v in starts])
     return AgentTracks(

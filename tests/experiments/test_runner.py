@@ -84,3 +84,36 @@ def test_cli_rejects_bad_requests(tmp_path: Path, capsys: pytest.CaptureFixture[
     with pytest.raises(SystemExit):
         main(["experiment", "hard20", "--data", str(tmp_path), "-o", str(tmp_path / "o")])
     assert not (tmp_path / "o").exists()
+
+
+def test_the_benchmark_drops_candidates_where_the_tracked_expert_leaves_the_map(tmp_path: Path,
+                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """The coverage rule is applied to the tracked log replay: a candidate on which it fails
+    drivable-area compliance is no test scenario, and the split file says why."""
+    from diffplan.evaluation.runner import ScenarioResult
+    from diffplan.experiments.runner import Pool, _Run
+    from tests.evaluation.test_evaluation import scenarios
+
+    cand = scenarios()
+
+    def bare_run(out: Path) -> _Run:  # a run over no input files (the candidates are given)
+        run = _Run.__new__(_Run)
+        run.out, run.data, run.profile, run.pool, run.log = out, [], PROFILE, Pool(None, progress=False), print
+        run.inputs, run.art = [], out / "artefacts"
+        return run
+
+    run = bare_run(tmp_path)
+
+    def fake(cand, planner, purpose, desc):  # type: ignore[no-untyped-def]
+        assert planner == "log-replay"
+        return [ScenarioResult(s.id, "", "", 0.0 if s.id == "crash" else 1.0,
+                               {"drivable_area_compliance": 0.0 if s.id == "crash" else 1.0}, "",
+                               {"drivable_area_compliance": "corner 0.34 m off"} if s.id == "crash" else {})
+                for s in cand]
+
+    monkeypatch.setattr(run, "_stored_results", fake)
+    kept, dropped = run._covered(cand)
+    assert [s.id for s in kept] == ["free"] and dropped == {"crash": "corner 0.34 m off"}
+    # and for real: the tracked replay of both hand scenes stays on the road
+    kept, dropped = bare_run(tmp_path / "real")._covered(cand)
+    assert [s.id for s in kept] == [s.id for s in cand] and dropped == {}

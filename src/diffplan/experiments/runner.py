@@ -291,7 +291,7 @@ class _Run:
         import json
 
         base = self.dataset(DataOptions(sample_every=self.profile.sample_every))
-        cand = validation_scenarios(self.data, base)  # the test candidates
+        cand, uncovered = self._covered(validation_scenarios(self.data, base))  # the test candidates
         by_type: dict[str, int] = {}
         for s in cand:
             by_type[s.metadata.scenario_type] = by_type.get(s.metadata.scenario_type, 0) + 1
@@ -310,28 +310,46 @@ class _Run:
         path = self.out / "benchmark" / "test_split.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({"rule": how, "candidates": len(cand), "per_type_candidates": by_type,
+                                    "dropped_expert_off_map": uncovered,
                                     "scenario_ids": ids, "types": {s.id: s.metadata.scenario_type for s in chosen}},
                                    indent=1))
         return Benchmark(tuple(sorted(chosen, key=lambda s: s.id)), spec, how)
 
-    def _hard(self, cand: list[Scenario], n: int) -> list[Scenario]:
-        """The hard split (lowest PDM-Closed NR score per type), its scores stored like any result."""
-        from diffplan.evaluation.split import hard_split
-
-        spec = {"planner": "pdm-closed", "mode": "nonreactive", "purpose": "hard split candidates"}
+    def _stored_results(self, cand: Sequence[Scenario], planner: str, purpose: str,
+                        desc: str) -> list[ScenarioResult]:
+        """Non-reactive results of ``planner`` on ``cand``, computed once and stored like any result."""
+        spec = {"planner": planner, "mode": "nonreactive", "purpose": purpose}
         bench = {"inputs": self.inputs, "scenario_ids": [s.id for s in cand], "sim_steps": self.profile.sim_steps}
         store = ResultStore(self.out / "results", warn=self.log)
         key = result_key(spec, bench)
         entry = store.get(key)
         if entry is None:
-            pdm = PlannerSpec("pdm-closed")
-            args = [(s, pdm, "nonreactive", self.profile.sim_steps) for s in cand]
-            rows = self.pool.map(evaluate_one, args, "hard split (PDM-Closed NR)")
-            store.put(key, spec, ["hard-split"], {"results": rows, "summary": summarize(rows)})
+            args = [(s, PlannerSpec(planner), "nonreactive", self.profile.sim_steps) for s in cand]
+            rows = self.pool.map(evaluate_one, args, desc)
+            store.put(key, spec, [purpose], {"results": rows, "summary": summarize(rows)})
             entry = store.get(key)
         assert entry is not None
         untimed = dict.fromkeys(("planner_ms_p50", "planner_ms_p99", "planner_ms_mean"), float("nan"))
-        results = [ScenarioResult(**{**r, **untimed}) for r in entry.payload["results"]]
+        return [ScenarioResult(**{**r, **untimed}) for r in entry.payload["results"]]
+
+    def _covered(self, cand: list[Scenario]) -> tuple[list[Scenario], dict[str, str]]:
+        """The candidates on which the *tracked* log replay stays on the map (drivable-area
+        compliance 1), and the dropped ones with the reason. Extraction checks the logged box
+        (``ExtractionConfig.max_off_map_m``); the LQR that tracks the log can leave the area by a
+        few centimetres more on a lane change at the edge, and then the expert itself scores 0:
+        such a scenario measures the map, not the planner."""
+        if not cand:
+            return cand, {}
+        results = self._stored_results(cand, "log-replay", "expert coverage", "expert coverage (log replay NR)")
+        off = {r.scenario_id: r.reasons.get("drivable_area_compliance", "left the drivable area")
+               for r in results if r.metrics.get("drivable_area_compliance") != 1.0}
+        return [s for s in cand if s.id not in off], off
+
+    def _hard(self, cand: list[Scenario], n: int) -> list[Scenario]:
+        """The hard split (lowest PDM-Closed NR score per type), its scores stored like any result."""
+        from diffplan.evaluation.split import hard_split
+
+        results = self._stored_results(cand, "pdm-closed", "hard split candidates", "hard split (PDM-Closed NR)")
         keep = set(hard_split(results, n))
         return [s for s in cand if s.id in keep]
 
