@@ -105,6 +105,8 @@ def _dataset_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--min-future", type=float, default=None, metavar="SECONDS",
                    help="shortest observed future of a subject (default: the full 8 s horizon; the rest is masked)")
     p.add_argument("--workers", type=int, default=1, help="processes building recordings in parallel")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="leave out a recording that does not load (listed in the report) instead of failing")
     p.add_argument("-o", "--output", type=Path, required=True)
     p.set_defaults(func="diffplan.commands.dataset:build_cmd")
 

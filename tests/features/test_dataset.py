@@ -102,6 +102,23 @@ def test_every_vehicle_subjects_in_two_workers_equal_one_worker(data_dir: Path, 
         build_dataset([data_dir], tmp_path / "bad", workers=0)
 
 
+def test_skip_bad_leaves_out_a_broken_recording_and_says_so(data_dir: Path, tmp_path: Path) -> None:
+    root = tmp_path / "logs"
+    shutil.copytree(data_dir, root)
+    bad = root / "rec_b" / "sumo_log.npz"
+    bad.write_bytes(bad.read_bytes()[:200])  # truncated
+    with pytest.raises(DataError, match=r"sumo_log\.npz"):
+        build_dataset([root], tmp_path / "strict")
+    assert not (tmp_path / "strict").exists()
+    m = build_dataset([root], tmp_path / "ds", skip_bad=True, workers=2)
+    assert [Path(s["path"]).parent.name for s in m.data["skipped"]] == ["rec_b"]
+    assert "sumo_log.npz" in m.data["skipped"][0]["error"]
+    assert "rec_b" not in {c["recording"] for c in m.chunks} and m.num_samples == 8 * (len(NAMES) - 1)
+    lines: list[str] = []
+    build_dataset([root], tmp_path / "ds", skip_bad=True, log=lines.append)
+    assert lines and lines[0].startswith("rebuilding")  # never reused as complete
+
+
 # ------------------------------------------------------------------ reading
 
 def test_cached_samples_equal_freshly_built_features(cache: Path, data_dir: Path) -> None:

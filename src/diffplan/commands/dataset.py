@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -50,6 +51,8 @@ def _tables(manifest: Manifest, console: Console) -> None:
         console.print(f"{sp} recordings: {', '.join(split['recordings'][sp]) or '-'}")
     for note in split.get("notes", []):
         console.print(f"note: {note}")
+    for bad in data.get("skipped", []):
+        console.print(f"[yellow]skipped[/yellow] {escape(bad['error'])}")
 
 
 def build_cmd(args: argparse.Namespace) -> int:
@@ -65,7 +68,7 @@ def build_cmd(args: argparse.Namespace) -> int:
         manifest = build_dataset(args.data, args.output, augment=args.augment, radius=args.radius, fmt=args.fmt,
                                  seed=args.seed, sample_every=args.sample_every, progress=on_progress,
                                  log=console.print, subjects=args.subjects, min_future_steps=min_future,
-                                 workers=args.workers)
+                                 workers=args.workers, skip_bad=args.skip_bad)
     _tables(manifest, console)
     console.print(f"manifest: {manifest.path}")
     return 0

@@ -239,11 +239,20 @@ class _ChunkWriter:
         self.buffer = []
 
 
+_Built = tuple[list[dict[str, Any]], list[dict[str, Any]], AugmentationReport | None, str | None]
+
+
 def _build_recording(tmp: Path, i: int, rec: dict[str, Any], chunk_size: int, aug: AugmentConfig,
-                     cfg: FeatureConfig) -> tuple[list[dict[str, Any]], list[dict[str, Any]], AugmentationReport]:
+                     cfg: FeatureConfig, skip_bad: bool = False) -> _Built:
     """One recording's samples into chunk files ``tmp/chunks/{i:04d}_*.npz``: (sample rows with
-    chunk numbers local to this recording, its chunks, its augmentation report)."""
-    log = get_loader(rec["format"]).load_recording(Path(rec["path"]))
+    chunk numbers local to this recording, its chunks, its augmentation report, None), or with
+    ``skip_bad`` for a recording that does not load: ([], [], None, its one-line error)."""
+    try:
+        log = get_loader(rec["format"]).load_recording(Path(rec["path"]))
+    except DataError as exc:
+        if not skip_bad:
+            raise
+        return [], [], None, str(exc)
     specs, report = plan_samples(log, aug)
     writer = _ChunkWriter(tmp, i, chunk_size)
     source, name = log.metadata.source, log.metadata.recording
@@ -257,21 +266,20 @@ def _build_recording(tmp: Path, i: int, rec: dict[str, Any], chunk_size: int, au
                         "rule": spec.rule, "behaviours": list(spec.behaviours),
                         "distance_m": round(spec.distance_m, 3), "chunk": k, "row": row})
     writer.flush()
-    return samples, [{**c, "source": source, "recording": name} for c in writer.chunks], report
+    return samples, [{**c, "source": source, "recording": name} for c in writer.chunks], report, None
 
 
-def _build_job(job: tuple[Path, int, dict[str, Any], int, AugmentConfig, FeatureConfig]) -> tuple[
-        list[dict[str, Any]], list[dict[str, Any]], AugmentationReport]:
+def _build_job(job: tuple[Path, int, dict[str, Any], int, AugmentConfig, FeatureConfig, bool]) -> _Built:
     return _build_recording(*job)
 
 
 def _recording_results(tmp: Path, options: dict[str, Any], aug: AugmentConfig, cfg: FeatureConfig,
-                       workers: int) -> Iterator[tuple[list[dict[str, Any]], list[dict[str, Any]], AugmentationReport]]:
+                       workers: int, skip_bad: bool) -> Iterator[_Built]:
     """Each recording's result in input order, built in ``workers`` processes (1: in this one).
     Every worker writes its own chunk files and holds one recording at a time, so memory is bounded
     by the largest recording, not by the dataset."""
     inputs = options["inputs"]
-    jobs = [(tmp, i, rec, int(options["chunk_size"]), aug, cfg) for i, rec in enumerate(inputs)]
+    jobs = [(tmp, i, rec, int(options["chunk_size"]), aug, cfg, skip_bad) for i, rec in enumerate(inputs)]
     if workers <= 1 or len(jobs) <= 1:
         yield from map(_build_job, jobs)
         return
@@ -283,18 +291,23 @@ def _recording_results(tmp: Path, options: dict[str, Any], aug: AugmentConfig, c
 
 
 def _build_into(tmp: Path, options: dict[str, Any], aug: AugmentConfig, cfg: FeatureConfig,
-                progress: Progress | None, workers: int = 1) -> dict[str, Any]:
+                progress: Progress | None, workers: int = 1, skip_bad: bool = False) -> dict[str, Any]:
     (tmp / CHUNK_DIR).mkdir(parents=True)
     samples: list[dict[str, Any]] = []
     chunks: list[dict[str, Any]] = []
     reports: list[AugmentationReport] = []
+    skipped: list[dict[str, str]] = []
     inputs = options["inputs"]
-    for i, (rec_samples, rec_chunks, report) in enumerate(_recording_results(tmp, options, aug, cfg, workers)):
+    for i, (rec_samples, rec_chunks, report, error) in enumerate(
+            _recording_results(tmp, options, aug, cfg, workers, skip_bad)):
         for smp in rec_samples:
             smp["chunk"] += len(chunks)
         samples += rec_samples
         chunks += rec_chunks
-        reports.append(report)
+        if report is not None:
+            reports.append(report)
+        if error is not None:
+            skipped.append({"path": inputs[i]["path"], "error": error})
         if progress is not None:
             progress(i + 1, len(inputs), f"{rec_chunks[0]['source']}:{rec_chunks[0]['recording']}" if rec_chunks
                      else Path(inputs[i]["path"]).name)
@@ -316,7 +329,7 @@ def _build_into(tmp: Path, options: dict[str, Any], aug: AugmentConfig, cfg: Fea
         "original": report.original, "augmented": report.added,
         "split": {"rule": SPLIT_RULE, "notes": notes,
                   "recordings": {sp: sorted(f"{a}:{b}" for (a, b), v in splits.items() if v == sp) for sp in SPLITS}},
-        "augmentation_report": asdict(report), "options": options, "chunks": chunks,
+        "augmentation_report": asdict(report), "options": options, "chunks": chunks, "skipped": skipped,
         "index_sha256": _sha256(tmp / INDEX),
     }
 
@@ -346,15 +359,18 @@ def build_dataset(paths: Sequence[Path | str], out_dir: Path | str, augment: str
                   fmt: str | None = None, seed: int = 0, sample_every: int = 10, cfg: FeatureConfig = FeatureConfig(),
                   chunk_size: int = 256, progress: Progress | None = None,
                   log: Callable[[str], None] | None = None, subjects: str = "designated",
-                  min_future_steps: int | None = None, workers: int = 1) -> Manifest:
+                  min_future_steps: int | None = None, workers: int = 1, skip_bad: bool = False) -> Manifest:
     """Build (or reuse, when usable) the cache of every planning sample under ``paths``.
 
     ``augment`` is the mode (none / interaction / random), ``radius`` the screening radius in metres,
     ``sample_every`` the steps between sample times, ``subjects`` the subject rule (designated / all)
     and ``min_future_steps`` the shortest observed future a subject may have (None: the full
     horizon; shorter futures are masked). ``workers`` processes build recordings in parallel (the
-    result does not depend on it). ``progress(done, total, recording)`` is called after each
-    recording; ``log`` receives one line on reuse or on why a cache is rebuilt.
+    result does not depend on it). ``skip_bad``: a recording that does not load is left out and
+    listed in the manifest's ``skipped`` (with its error) instead of failing the build; a cache
+    with skipped recordings is never reused as complete (the next build tries them again).
+    ``progress(done, total, recording)`` is called after each recording; ``log`` receives one line
+    on reuse or on why a cache is rebuilt.
     """
     out = Path(out_dir)
     if workers < 1:
@@ -377,7 +393,9 @@ def build_dataset(paths: Sequence[Path | str], out_dir: Path | str, augment: str
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
-        data = _build_into(tmp, options, aug, cfg, progress, workers)
+        data = _build_into(tmp, options, aug, cfg, progress, workers, skip_bad)
+        if data["skipped"]:  # never reused as it is: the next build tries the skipped recordings again
+            data["options"] = {**data["options"], "skipped": [s["path"] for s in data["skipped"]]}
         (tmp / MANIFEST).write_text(json.dumps(data, indent=1))
         _replace_dir(tmp, out)
     finally:
