@@ -57,6 +57,7 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--animate", type=int, default=3, help="write rollout GIFs of the N worst scenarios")
     p.add_argument("--animate-ids", nargs="+", help="also animate these scenario ids")
     p.add_argument("--format", dest="fmt")
+    p.add_argument("--skip-bad", action="store_true", help="leave out recordings that do not load (listed)")
     p.add_argument("-o", "--output", type=Path, required=True)
     p.set_defaults(func="diffplan.commands.evaluate:evaluate_cmd")
 

@@ -103,3 +103,17 @@ def test_cli_reports_bad_input_in_one_line(tmp_path: Path) -> None:
     assert "Traceback" not in out.stderr
     assert str(tmp_path / "missing") in out.stderr and len(out.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "o").exists()
+
+
+def test_skip_bad_recordings_when_asked(tmp_path: Path) -> None:
+    from diffplan.evaluation.scenarios import load_scenarios
+    from tests.features.hand_scenes import log_of, straight, tracks, write_sumo_recording
+
+    for name in ("good", "bad"):
+        write_sumo_recording(log_of(tracks([straight(0, 0, 8.0)])), tmp_path, name)
+    (tmp_path / "bad" / "sumo_log.npz").write_bytes(b"PK\x03\x04 not a zip")
+    with pytest.raises(DataError, match="bad"):
+        load_scenarios([tmp_path], progress=False)
+    skipped: list[str] = []
+    load_scenarios([tmp_path], progress=False, skipped=skipped)
+    assert len(skipped) == 1 and "bad" in skipped[0] and "\n" not in skipped[0]

@@ -17,7 +17,10 @@ from diffplan.sim.simulator import SimConfig
 def evaluate_cmd(args: argparse.Namespace) -> int:
     console = wide_console()
     ids = read_split(args.split) if args.split else None
-    scenarios = load_scenarios(args.data, args.fmt, ids=ids)
+    skipped: list[str] | None = [] if args.skip_bad else None
+    scenarios = load_scenarios(args.data, args.fmt, ids=ids, skipped=skipped)
+    for why in skipped or []:
+        console.print(f"skipped {why}", markup=False, highlight=False)
     if args.types:
         scenarios = [s for s in scenarios if s.metadata.scenario_type in set(args.types)]
     if args.max_scenarios:

@@ -14,13 +14,22 @@ from diffplan.scenario.loaders import find_recordings, get_loader
 
 
 def load_scenarios(paths: Sequence[Path], fmt: str | None = None, cfg: ExtractionConfig = ExtractionConfig(),
-                   ids: Sequence[str] | None = None, progress: bool = True) -> list[Scenario]:
+                   ids: Sequence[str] | None = None, progress: bool = True,
+                   skipped: list[str] | None = None) -> list[Scenario]:
     """Every closed-loop scenario of the recordings under ``paths`` (only ``ids`` when given, in
-    which case every id must be found)."""
+    which case every id must be found). With a ``skipped`` list, a recording that does not load is
+    left out and its one-line error appended there; without one, the error is raised."""
     recordings = [rec for p in paths for rec in find_recordings(Path(p), fmt)]
     out: list[Scenario] = []
     for name, rec in tqdm(recordings, desc="loading", disable=not progress, unit="rec"):
-        out += extract_scenarios(get_loader(name).load_recording(rec), cfg)
+        try:
+            log = get_loader(name).load_recording(rec)
+        except DataError as exc:
+            if skipped is None:
+                raise
+            skipped.append(str(exc))
+            continue
+        out += extract_scenarios(log, cfg)
     if ids is not None:
         wanted = set(ids)
         found = {s.id for s in out}
