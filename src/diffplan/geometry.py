@@ -2,10 +2,27 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
+from diffplan.errors import DataError
+
 FloatArray = NDArray[np.float64]
+
+#: most points a resampling may produce: 1000 km of lane at 1 m (a larger count comes from a corrupted
+#: polyline, e.g. two points 1e9 m apart, and would allocate gigabytes)
+MAX_RESAMPLE_POINTS = 1_000_000
+
+
+class PolylineSizeError(DataError, ValueError):
+    """A resampling that would produce more than ``MAX_RESAMPLE_POINTS`` points (or a non-finite
+    polyline). A DataError, so the CLI prints it as one line; a ValueError, so code that guards
+    numeric input with ``except ValueError`` catches it too. Loaders re-raise it naming their file."""
+
+    def __init__(self, field: str, value: object, reason: str) -> None:
+        super().__init__("<polyline>", field, value, reason)
 
 
 def wrap_angle(angle: NDArray[np.floating] | float) -> NDArray[np.float64]:
@@ -55,6 +72,8 @@ def dedupe_polyline(polyline: NDArray[np.floating], eps: float = 1e-6) -> FloatA
 
 def resample_polyline(polyline: NDArray[np.floating], num_points: int) -> FloatArray:
     """Resample a polyline (P, 2) to ``num_points`` points equally spaced in arc length."""
+    if not 1 <= num_points <= MAX_RESAMPLE_POINTS:
+        raise PolylineSizeError("num_points", num_points, f"outside [1, {MAX_RESAMPLE_POINTS}]")
     pl = dedupe_polyline(polyline)
     if len(pl) == 1:
         return np.repeat(pl, num_points, axis=0)
@@ -64,11 +83,18 @@ def resample_polyline(polyline: NDArray[np.floating], num_points: int) -> FloatA
 
 
 def resample_by_spacing(polyline: NDArray[np.floating], spacing: float) -> FloatArray:
-    """Resample a polyline at a fixed arc-length ``spacing`` (the last point is kept)."""
+    """Resample a polyline at a fixed arc-length ``spacing`` (the last point is kept).
+
+    Raises PolylineSizeError when that takes more than ``MAX_RESAMPLE_POINTS`` points."""
     pl = dedupe_polyline(polyline)
     if len(pl) == 1:
         return pl
     s = arc_length(pl)
+    if not (math.isfinite(spacing) and spacing > 0):
+        raise PolylineSizeError("spacing", spacing, "must be a positive finite number of metres")
+    if not math.isfinite(s[-1]) or s[-1] / spacing >= MAX_RESAMPLE_POINTS:
+        raise PolylineSizeError("length", float(s[-1]), f"resampling every {spacing:g} m would take more than "
+                                f"{MAX_RESAMPLE_POINTS} points")
     t = np.arange(0.0, s[-1], spacing)
     if s[-1] - t[-1] > 1e-6:
         t = np.append(t, s[-1])

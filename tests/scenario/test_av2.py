@@ -354,3 +354,110 @@ def test_shapes_of_crosswalk_polygons_are_simple(mf: Scenario, sensor: Scenario)
     for s in (mf, sensor):
         for cw in s.map.crosswalks:
             assert shapely.Polygon(cw).is_valid
+
+
+# ---------------------------------------------------------------- hostile input: sizes, parse limits, corruption
+
+def test_declared_step_count_is_bounded_before_allocating(tmp_path: Path, mf_dir: Path) -> None:
+    """num_timestamps = 10^6 with a matching timestamp span once allocated > 1 GB of track arrays."""
+    parquet, _ = _copy_mf(tmp_path, mf_dir)
+    table = pq.read_table(parquet)
+    t = 1_000_000
+    start = table.column("start_timestamp").to_numpy()[0]
+    i = table.schema.get_field_index("num_timestamps")
+    table = table.set_column(i, "num_timestamps", pa.array(np.full(table.num_rows, t, np.int64)))
+    j = table.schema.get_field_index("end_timestamp")
+    table = table.set_column(j, "end_timestamp", pa.array(np.full(table.num_rows, start + (t - 1) * 1e8)))
+    pq.write_table(table, parquet)
+    err = _raises(parquet, av2, parquet)
+    assert (err.field, err.value) == ("num_timestamps", t) and "steps" in err.reason
+
+
+def test_sensor_timestamp_span_is_bounded_before_allocating(tmp_path: Path) -> None:
+    """Two sweeps 10^5 s apart would make a 10^6-step grid for the ego and every track."""
+    folder = _hand_log(tmp_path)
+    ann_path = folder / "annotations.feather"
+    table = pf.read_table(ann_path)
+    ts = table.column("timestamp_ns").to_numpy().copy()
+    ts[2] = ts[0] + 100_000 * 10**9
+    pf.write_feather(table.set_column(0, "timestamp_ns", pa.array(ts)), ann_path)
+    err = _raises(folder, av2_sensor, ann_path)
+    assert err.field == "timestamp_ns" and "steps" in err.reason
+
+
+def test_sensor_pose_file_without_rows(tmp_path: Path) -> None:
+    folder = _hand_log(tmp_path)
+    pose_path = folder / "city_SE3_egovehicle.feather"
+    pf.write_feather(pf.read_table(pose_path).slice(0, 0), pose_path)
+    err = _raises(folder, av2_sensor, pose_path)
+    assert (err.field, err.value) == ("timestamp_ns", 0) and "no ego poses" in err.reason
+
+
+def test_sensor_wrongly_typed_and_negative_columns(tmp_path: Path) -> None:
+    folder = _hand_log(tmp_path)
+    ann_path = folder / "annotations.feather"
+    table = pf.read_table(ann_path)
+    i = table.schema.get_field_index("tx_m")
+    pf.write_feather(table.set_column(i, "tx_m", pa.array(["a", "b", "c"])), ann_path)
+    assert _raises(folder, av2_sensor, ann_path).field == "tx_m"
+    pf.write_feather(table.set_column(0, "timestamp_ns", pa.array([-5, 0, 100_000_000])), ann_path)
+    err = _raises(folder, av2_sensor, ann_path)
+    assert (err.field, err.value) == ("timestamp_ns", -5)
+
+
+@pytest.mark.parametrize("which", ["annotations.feather", "city_SE3_egovehicle.feather"])
+def test_sensor_bit_flipped_feathers(tmp_path: Path, sensor_dir: Path, which: str) -> None:
+    """Byte flips across the first 4 KB (schema, first buffers): a clean load or a DataError, never an
+    ArrowException."""
+    folder = tmp_path / "log"
+    shutil.copytree(sensor_dir, folder)
+    target = folder / which
+    good = target.read_bytes()
+    for pos in range(0, min(len(good), 4096), 211):
+        bad = bytearray(good)
+        bad[pos] ^= 0xFF
+        target.write_bytes(bytes(bad))
+        try:
+            av2_sensor.load_recording(folder)
+        except DataError as e:
+            assert "\n" not in str(e)
+
+
+def test_map_json_parser_limits(tmp_path: Path, mf_dir: Path) -> None:
+    parquet, archive = _copy_mf(tmp_path, mf_dir)
+    raw = json.loads(archive.read_text())
+    archive.write_text('{"lane_segments": ' + "[" * 100_000 + "]" * 100_000 + "}")  # RecursionError in json
+    err = _raises(parquet, av2, archive)
+    assert err.field == "json" and "nested too deeply" in err.reason
+    archive.write_text('{"lane_segments": {}, "x": ' + "9" * 4400 + "}")  # beyond int max str digits
+    assert _raises(parquet, av2, archive).field == "json"
+    key = next(iter(raw["lane_segments"]))
+    bad = json.loads(json.dumps(raw))
+    bad["lane_segments"]["\u00b2"] = bad["lane_segments"].pop(key)  # isdigit() but not an int
+    archive.write_text(json.dumps(bad))
+    err = _raises(parquet, av2, archive)
+    assert (err.field, err.value) == ("lane_segments[\u00b2].id", int(key))
+    bad = json.loads(json.dumps(raw))
+    bad["lane_segments"][key]["left_lane_boundary"][0]["x"] = 1e30
+    archive.write_text(json.dumps(bad))
+    err = _raises(parquet, av2, archive)
+    assert (err.field, err.value) == (f"lane_segments[{key}].left_lane_boundary[0].x", 1e30)
+
+
+def test_forecasting_wrongly_typed_column(tmp_path: Path, mf_dir: Path) -> None:
+    parquet, _ = _copy_mf(tmp_path, mf_dir)
+    table = pq.read_table(parquet)
+    i = table.schema.get_field_index("timestep")
+    pq.write_table(table.set_column(i, "timestep", pa.array([str(v) for v in table.column(i).to_pylist()])), parquet)
+    err = _raises(parquet, av2, parquet)
+    assert err.field == "timestep" and "integers" in err.reason
+
+
+def test_absurd_positions_are_refused(tmp_path: Path, mf_dir: Path) -> None:
+    parquet, _ = _copy_mf(tmp_path, mf_dir)
+    table = pq.read_table(parquet)
+    x = table.column("position_x").to_numpy().copy()
+    x[3] = 1e30
+    pq.write_table(table.set_column(table.schema.get_field_index("position_x"), "position_x", pa.array(x)), parquet)
+    err = _raises(parquet, av2, parquet)
+    assert err.field == "scenario" and "x 1e+30 beyond the plausible" in err.reason

@@ -8,6 +8,7 @@ radians counter-clockwise from +x). Agent positions are box centres.
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -49,9 +50,34 @@ class DataValidationError(ValueError):
     """A Scenario whose arrays disagree in shape or content (raised by ``validate``)."""
 
 
+# Plausibility bounds of ``validate``: far beyond any real recording (AV2 and nuScenes city frames
+# reach ~1e4 m, Waymo's ~1e5 m; motorway traffic ~50 m/s), yet they refuse the absurd finite
+# values a corrupted or hostile file carries (1e30 m positions, 1e300 m boxes, 1e308 km/h limits),
+# which would otherwise overflow later arithmetic or blow up allocations sized from them.
+MAX_COORDINATE = 1e7  #: m, |x| and |y| of track states and map points
+MAX_BOX_SIZE = 50.0  #: m, box length and width are in (0, MAX_BOX_SIZE]
+MAX_SPEED = 500.0  #: m/s, |vx| and |vy| of track states
+MAX_HEADING = 1e3  #: rad, |heading| (headings need not be wrapped, but must keep their precision)
+#: m/s, a lane speed limit is NaN (unknown) or in [MIN_SPEED_LIMIT, MAX_SPEED_LIMIT] (3.6 to 360 km/h)
+MIN_SPEED_LIMIT, MAX_SPEED_LIMIT = 1.0, 100.0
+
+
 def _check(cond: bool, what: str) -> None:
     if not cond:
         raise DataValidationError(what)
+
+
+def _check_real(arr: NDArray[np.generic], name: str) -> None:
+    """A real floating-point array (complex, integer-coded or object arrays are refused)."""
+    _check(isinstance(arr, np.ndarray) and arr.dtype.kind == "f", f"{name} must be a real float array, "
+           f"not {getattr(arr, 'dtype', type(arr).__name__)}")
+
+
+def _check_points(arr: NDArray[np.generic], name: str) -> None:
+    """Finite (P, 2) points within MAX_COORDINATE."""
+    _check_real(arr, name)
+    _check(bool(np.isfinite(arr).all()), f"non-finite {name}")
+    _check(bool((np.abs(arr) <= MAX_COORDINATE).all()), f"{name} has a coordinate beyond {MAX_COORDINATE:g} m")
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,11 +126,18 @@ class AgentTracks:
         for name in ("y", "heading", "vx", "vy", "length", "width", "valid"):
             _check(getattr(self, name).shape == (n, t), f"{name} shape {getattr(self, name).shape} != ({n}, {t})")
         _check(self.valid.dtype == np.bool_, "valid must be bool")
+        _check(self.types.dtype.kind in "iu", f"types must be integer codes, not {self.types.dtype}")
         if n:
             _check(bool(np.isin(self.types, [int(a) for a in AgentType]).all()), "unknown agent type code")
-        for name in ("x", "y", "heading", "vx", "vy", "length", "width"):
+        bounds = {"x": MAX_COORDINATE, "y": MAX_COORDINATE, "heading": MAX_HEADING, "vx": MAX_SPEED,
+                  "vy": MAX_SPEED, "length": MAX_BOX_SIZE, "width": MAX_BOX_SIZE}
+        for name, bound in bounds.items():
             arr = getattr(self, name)
-            _check(bool(np.isfinite(arr[self.valid]).all()), f"non-finite {name} at a valid step")
+            _check_real(arr, name)
+            at_valid = arr[self.valid]
+            _check(bool(np.isfinite(at_valid).all()), f"non-finite {name} at a valid step")
+            _check(bool((np.abs(at_valid) <= bound).all()),
+                   f"{name} {float(np.abs(at_valid).max()):.6g} beyond the plausible {bound:g} at a valid step")
         _check(bool((self.length[self.valid] > 0).all() and (self.width[self.valid] > 0).all()),
                "non-positive box size at a valid step")
 
@@ -168,12 +201,22 @@ class LaneMap:
                 arr = getattr(lane, name)
                 _check(arr.ndim == 2 and arr.shape[1] == 2 and arr.shape[0] >= 2,
                        f"lane {lid}: {name} shape {arr.shape} is not (P>=2, 2)")
-                _check(bool(np.isfinite(arr).all()), f"lane {lid}: non-finite {name}")
+                _check_points(arr, f"lane {lid}: {name}")
+            limit = lane.speed_limit
+            _check(isinstance(limit, float | int | np.floating) and not isinstance(limit, bool)
+                   and (math.isnan(limit) or MIN_SPEED_LIMIT <= limit <= MAX_SPEED_LIMIT),
+                   f"lane {lid}: speed_limit {limit!r} m/s is neither NaN (unknown) nor in "
+                   f"[{MIN_SPEED_LIMIT:g}, {MAX_SPEED_LIMIT:g}]")
             for rel in ("successors", "predecessors", "left_neighbors", "right_neighbors"):
                 for other in getattr(lane, rel):
                     _check(other in self.lanes, f"lane {lid}: {rel} refers to unknown lane {other!r}")
         for i, cw in enumerate(self.crosswalks):
             _check(cw.ndim == 2 and cw.shape[1] == 2 and cw.shape[0] >= 3, f"crosswalk {i} shape {cw.shape}")
+            _check_points(cw, f"crosswalk {i}")
+        for i, area in enumerate(self.drivable_areas):
+            _check(isinstance(area, shapely.Geometry), f"drivable area {i} is a {type(area).__name__}")
+            if not area.is_empty:
+                _check_points(np.asarray(area.bounds, dtype=np.float64).reshape(2, 2), f"drivable area {i}")
 
     @cached_property
     def lane_ids(self) -> tuple[str, ...]:
@@ -287,6 +330,8 @@ class Scenario:
         """Check shapes and cross-references; returns self so loaders can chain it."""
         t = self.num_steps
         _check(self.timestamps.ndim == 1, "timestamps must be 1-D")
+        _check_real(self.timestamps, "timestamps")
+        _check(bool(np.isfinite(self.timestamps).all()), "non-finite timestamps")
         if t > 1:
             _check(bool(np.allclose(np.diff(self.timestamps), DT, atol=1e-3)), "timestamps are not spaced by 0.1 s")
         self.tracks.validate()

@@ -1,20 +1,27 @@
 """Native on-disk form of a Scenario: one ``.npz`` of plain arrays plus a JSON header.
 
-Loading never unpickles (``allow_pickle=False``); a truncated or edited file gives a DataError.
+Loading never unpickles (object arrays are refused) and reads only the members it knows, each
+after checking its declared uncompressed size (``MAX_MEMBER_BYTES``, ``MAX_TOTAL_BYTES``) against
+the shape its ``.npy`` header declares: a zip bomb or a header claiming terabytes is refused before
+anything is allocated. A truncated, edited or hostile file gives a one-line DataError.
 """
 
 from __future__ import annotations
 
+import io
 import json
+import math
 import os
 import tempfile
 import zipfile
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import shapely
 from numpy.typing import NDArray
+from shapely.errors import GEOSException
 
 from diffplan.errors import DataError
 from diffplan.scenario.datatypes import (
@@ -40,7 +47,13 @@ def _pack(polys: list[NDArray[np.float64]]) -> tuple[NDArray[np.float64], NDArra
 
 
 def _unpack(points: NDArray[np.float64], offsets: NDArray[np.int64]) -> list[NDArray[np.float64]]:
-    return [points[offsets[i]:offsets[i + 1]] for i in range(len(offsets) - 1)]
+    """Polylines from packed points; offsets must rise from 0 to len(points) (ValueError if not)."""
+    if offsets.ndim != 1 or offsets.dtype.kind not in "iu" or len(offsets) < 1 or points.ndim != 2:
+        raise ValueError(f"offsets {offsets.shape} {offsets.dtype} / points {points.shape} are not a packing")
+    o = offsets.astype(np.int64)
+    if o[0] != 0 or o[-1] != len(points) or (np.diff(o) < 0).any():
+        raise ValueError(f"offsets do not rise from 0 to {len(points)}")
+    return [points[o[i]:o[i + 1]] for i in range(len(o) - 1)]
 
 
 def save_scenario(scenario: Scenario, path: str | Path) -> Path:
@@ -97,15 +110,97 @@ def save_scenario(scenario: Scenario, path: str | Path) -> Path:
     return path
 
 
+#: every member an archive may hold (anything else in the zip is ignored, never decompressed)
+MEMBERS = ("header", "timestamps", "track_ids", "track_types", "light_states",
+           *(f"track_{n}" for n in _TRACK_ARRAYS),
+           *(f"lane_{n}{o}" for n in ("centerline", "left_boundary", "right_boundary") for o in ("", "_offsets")),
+           "crosswalks", "crosswalk_offsets", "area_rings", "area_ring_offsets", "area_ring_owner",
+           "area_ring_is_hole")
+#: bounds on what one archive may make us allocate: per member, and in all (decompressed bytes). A
+#: 2-hour SUMO log of 500 vehicles is ~0.6 GB of track arrays; anything larger is corrupted or hostile.
+MAX_MEMBER_BYTES = 1 << 30
+MAX_TOTAL_BYTES = 2 << 30
+_NPY_HEADER_MAX = 10_000
+
+
+def _read_member(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo) -> NDArray[Any]:
+    """One ``.npy`` member, refused before allocating when its declared uncompressed size is too
+    large or disagrees with the shape x itemsize its header declares."""
+    name = info.filename.removesuffix(".npy")
+    if info.file_size > MAX_MEMBER_BYTES:
+        raise DataError(path, name, info.file_size, f"declares {info.file_size} bytes (at most {MAX_MEMBER_BYTES})")
+    with z.open(info) as f:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f, max_header_size=_NPY_HEADER_MAX)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f, max_header_size=_NPY_HEADER_MAX)
+        else:
+            raise DataError(path, name, version, "unsupported .npy version")
+        if dtype.hasobject:
+            raise DataError(path, name, str(dtype), "object arrays are never loaded (they would unpickle)")
+        nbytes = math.prod(shape) * dtype.itemsize
+        if nbytes != info.file_size - f.tell():
+            raise DataError(path, name, list(shape), f"shape x itemsize = {nbytes} bytes, but the member holds "
+                            f"{info.file_size - f.tell()}")
+        arr = np.empty(math.prod(shape), dtype=dtype)
+        got = cast(io.BufferedIOBase, f).readinto(arr.view(np.uint8).data) if nbytes else 0
+    if got != nbytes:
+        raise DataError(path, name, got, f"truncated: {nbytes} bytes expected")
+    return arr.reshape(shape[::-1]).T if fortran else arr.reshape(shape)
+
+
+def _read_archive(path: Path) -> dict[str, NDArray[Any]]:
+    with zipfile.ZipFile(path) as z:
+        infos = {i.filename.removesuffix(".npy"): i for i in z.infolist() if i.filename.endswith(".npy")}
+        known = [infos[m] for m in MEMBERS if m in infos]
+        total = sum(i.file_size for i in known)
+        if total > MAX_TOTAL_BYTES:
+            raise DataError(path, "file", total, f"declares {total} uncompressed bytes (at most {MAX_TOTAL_BYTES})")
+        return {i.filename.removesuffix(".npy"): _read_member(path, z, i) for i in known}
+
+
+def _areas(rings: list[NDArray[np.float64]], owner: NDArray[np.generic],
+           is_hole: NDArray[np.generic]) -> list[shapely.Polygon]:
+    """Polygons from rings with their owner index: owners 0..K-1, each starting with its exterior."""
+    if owner.ndim != 1 or owner.dtype.kind not in "iu" or is_hole.shape != owner.shape or len(owner) != len(rings):
+        raise ValueError(f"area_ring_owner {owner.shape} {owner.dtype} / area_ring_is_hole {is_hole.shape} do not "
+                         f"index the {len(rings)} area rings")
+    groups: dict[int, list[int]] = {}
+    for r, o in enumerate(owner.tolist()):
+        groups.setdefault(o, []).append(r)
+    if sorted(groups) != list(range(len(groups))):
+        raise ValueError("area_ring_owner is not the polygon indices 0..K-1")
+    areas = []
+    for k in range(len(groups)):
+        first, *holes = groups[k]
+        if bool(is_hole[first]) or not all(bool(is_hole[h]) for h in holes):
+            raise ValueError(f"drivable area {k}: its first ring must be the exterior and the rest holes")
+        areas.append(shapely.Polygon(rings[first], [rings[h] for h in holes]))
+    return areas
+
+
 def load_scenario(path: str | Path) -> Scenario:
+    """Read an archive written by ``save_scenario``; anything malformed is a one-line DataError."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, EOFError, OSError, ValueError) as exc:
+        data = _read_archive(path)
+    except DataError:
+        raise
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, NotImplementedError,
+            RuntimeError) as exc:
         raise DataError(path, "file", path.name, f"not a readable scenario archive ({exc})") from None
+    except MemoryError:
+        raise DataError(path, "file", path.name, "declares arrays too large to load") from None
+    header: dict[str, Any] = {}
     try:
-        header = json.loads(str(data["header"]))
+        raw = data["header"]
+        if raw.dtype.kind != "U" or raw.ndim != 0:
+            raise DataError(path, "header", f"{raw.dtype} {raw.shape}", "expected one JSON string")
+        parsed = json.loads(str(raw))
+        if not isinstance(parsed, dict):
+            raise DataError(path, "header", type(parsed).__name__, "the JSON header is not an object")
+        header = parsed
         if header.get("format_version") != FORMAT_VERSION:
             raise DataError(path, "format_version", header.get("format_version"), f"expected {FORMAT_VERSION}")
         polys = {n: _unpack(data[f"lane_{n}"], data[f"lane_{n}_offsets"])
@@ -119,11 +214,11 @@ def load_scenario(path: str | Path) -> Scenario:
                 right_neighbors=tuple(meta["right_neighbors"]),
                 speed_limit=float("nan") if meta["speed_limit"] is None else float(meta["speed_limit"]),
                 kind=LaneKind(meta["kind"]), is_intersection=bool(meta["is_intersection"]))
+        if len(lanes) != len(polys["centerline"]):
+            raise DataError(path, "lanes", len(lanes), f"the header lists {len(lanes)} lanes (or repeats an id), "
+                            f"the arrays hold {len(polys['centerline'])}")
         rings = _unpack(data["area_rings"], data["area_ring_offsets"])
-        areas = []
-        for i in sorted(set(data["area_ring_owner"].tolist())):
-            mine = [r for r, o, h in zip(rings, data["area_ring_owner"], data["area_ring_is_hole"]) if o == i]
-            areas.append(shapely.Polygon(mine[0], mine[1:]))
+        areas = _areas(rings, data["area_ring_owner"], data["area_ring_is_hole"])
         tracks = AgentTracks(ids=data["track_ids"].astype(str), types=data["track_types"],
                              **{n: data[f"track_{n}"] for n in _TRACK_ARRAYS})
         scenario = Scenario(
@@ -138,5 +233,7 @@ def load_scenario(path: str | Path) -> Scenario:
         raise
     except DataValidationError as exc:
         raise DataError(path, "scenario", header.get("id", "?"), str(exc)) from None
-    except (KeyError, TypeError, ValueError, IndexError, json.JSONDecodeError) as exc:
-        raise DataError(path, "content", type(exc).__name__, f"malformed scenario archive: {exc}") from None
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError, RecursionError,
+            GEOSException) as exc:
+        reason = " ".join(str(exc).split())[:200]
+        raise DataError(path, "content", type(exc).__name__, f"malformed scenario archive: {reason}") from None

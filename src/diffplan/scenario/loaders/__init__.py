@@ -127,6 +127,9 @@ def find_recordings(path: Path, fmt: str | None = None) -> list[tuple[str, Path]
     found: list[tuple[str, Path]] = []
     for name in formats:
         found += [(name, rec) for rec in sorted(_find(name, path, depth=2))]
+    if fmt and not found:  # an explicit format that finds nothing is a mistake, not an empty dataset
+        raise DataError(path, "--format", fmt, "no recording of this format here" if path.exists()
+                        else "the path does not exist")
     return found
 
 

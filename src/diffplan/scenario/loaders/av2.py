@@ -13,7 +13,7 @@ Ford Fusion Hybrid size). ``start_time`` stays empty: AV2 timestamps are not wal
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -50,10 +50,30 @@ COLUMNS = ("observed", "track_id", "object_type", "object_category", "timestep",
            "heading", "velocity_x", "velocity_y", "start_timestamp", "end_timestamp", "num_timestamps",
            "focal_track_id", "city")
 _FLOAT_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+_KINDS = {**dict.fromkeys(("timestep", "num_timestamps"), "iu"),
+          **dict.fromkeys((*_FLOAT_COLUMNS, "start_timestamp", "end_timestamp"), "iuf"),
+          **dict.fromkeys(("track_id", "object_type", "focal_track_id", "city"), "OUS")}
+#: longest recording either AV2 loader accepts, in 0.1 s steps (10 min; AV2 forecasting scenarios
+#: are 11 s, sensor logs ~15 s). Sizes come from the file, so they are bounded before allocating.
+MAX_STEPS = 6000
+#: most (track, step) cells of the dense track arrays (~40 MB per array; real scenarios hold < 1e5)
+MAX_CELLS = 5_000_000
 
 
-def read_columns(path: Path, table: pa.Table, columns: Sequence[str]) -> dict[str, NDArray[np.generic]]:
-    """Named columns of a pyarrow table as numpy arrays; a missing or null-holding column is a DataError."""
+def check_grid_size(path: Path, field: str, n: int, t: int, rows: int) -> None:
+    """Refuse a (tracks, steps) grid that no real recording needs before it is allocated: more steps
+    than MAX_STEPS or than rows (every step holds at least the ego's row), or more than MAX_CELLS."""
+    if t > MAX_STEPS or t > rows:
+        raise DataError(path, field, t, f"{t} steps: more than the {min(MAX_STEPS, rows)} allowed "
+                        f"(at most {MAX_STEPS} = {MAX_STEPS * DT:.0f} s, and not more than the {rows} rows)")
+    if n * t > MAX_CELLS:
+        raise DataError(path, field, t, f"{n} tracks x {t} steps exceeds the {MAX_CELLS} cells a recording may hold")
+
+
+def read_columns(path: Path, table: pa.Table, columns: Sequence[str],
+                 kinds: Mapping[str, str] | None = None) -> dict[str, NDArray[np.generic]]:
+    """Named columns of a pyarrow table as numpy arrays; a missing or null-holding column, or one whose
+    numpy dtype kind is not in ``kinds[name]`` (e.g. "iu" integers, "iuf" numbers), is a DataError."""
     out: dict[str, NDArray[np.generic]] = {}
     for name in columns:
         if name not in table.column_names:
@@ -61,7 +81,12 @@ def read_columns(path: Path, table: pa.Table, columns: Sequence[str]) -> dict[st
         col = table.column(name)
         if col.null_count:
             raise DataError(path, name, None, f"{col.null_count} null values")
-        out[name] = col.to_numpy(zero_copy_only=False)
+        arr = col.to_numpy(zero_copy_only=False)
+        allowed = (kinds or {}).get(name)
+        if allowed is not None and arr.dtype.kind not in allowed:
+            raise DataError(path, name, str(col.type), "wrong column type (expected "
+                            f"{'integers' if allowed == 'iu' else 'numbers' if allowed == 'iuf' else 'text'})")
+        out[name] = arr
     return out
 
 
@@ -71,9 +96,14 @@ def _read_parquet(path: Path) -> dict[str, NDArray[np.generic]]:
 
     try:
         table = pq.read_table(path)
+        return read_columns(path, table, COLUMNS, _KINDS)
     except (OSError, pa.ArrowException) as e:
-        raise DataError(path, "parquet", None, f"cannot read: {e}") from None
-    return read_columns(path, table, COLUMNS)
+        raise DataError(path, "parquet", None, f"cannot read: {one_line(e)}") from None
+
+
+def one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text[:200] + ("..." if len(text) > 200 else "")
 
 
 def _single(path: Path, cols: dict[str, NDArray[np.generic]], name: str) -> object:
@@ -87,8 +117,11 @@ def _single(path: Path, cols: dict[str, NDArray[np.generic]], name: str) -> obje
 def _num_steps(path: Path, cols: dict[str, NDArray[np.generic]]) -> int:
     """T from num_timestamps, checked against the start/end timestamps (ns) and the timestep column."""
     t = int(_single(path, cols, "num_timestamps"))  # type: ignore[call-overload]
+    if t < 1:
+        raise DataError(path, "num_timestamps", t, "must be at least 1")
+    check_grid_size(path, "num_timestamps", 1, t, len(cols["timestep"]))
     span = (float(_single(path, cols, "end_timestamp")) - float(_single(path, cols, "start_timestamp"))) * 1e-9  # type: ignore[arg-type]
-    if t < 1 or abs(span - (t - 1) * DT) > 0.5 * DT:
+    if abs(span - (t - 1) * DT) > 0.5 * DT:
         raise DataError(path, "end_timestamp", span, f"span does not match {t} steps of {DT} s")
     steps = cols["timestep"].astype(np.int64)
     bad = np.flatnonzero((steps < 0) | (steps >= t))
@@ -118,6 +151,7 @@ def _tracks(path: Path, cols: dict[str, NDArray[np.generic]], t: int) -> AgentTr
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
     n, rows, steps = len(ids), rank[row_track], cols["timestep"].astype(np.int64)
+    check_grid_size(path, "track_id", n, t, len(tid))
     counts = np.zeros((n, t), np.int64)
     np.add.at(counts, (rows, steps), 1)
     if (counts > 1).any():
@@ -190,5 +224,5 @@ def load_recording(path: Path) -> Scenario:
         raise DataError(path, "scenario", sid, str(e)) from None
 
 
-__all__ = ["COLUMNS", "DEFAULT_SIZES", "EGO_ID", "MAP_GLOB", "TYPES", "find_recordings", "load_recording",
-           "read_columns"]
+__all__ = ["COLUMNS", "DEFAULT_SIZES", "EGO_ID", "MAP_GLOB", "MAX_CELLS", "MAX_STEPS", "TYPES", "check_grid_size",
+           "find_recordings", "load_recording", "one_line", "read_columns"]

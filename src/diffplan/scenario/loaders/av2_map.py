@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,15 +28,18 @@ from typing import Any
 import numpy as np
 import shapely
 from numpy.typing import NDArray
+from shapely.errors import GEOSException
 
 from diffplan.errors import DataError
-from diffplan.geometry import resample_polyline
-from diffplan.scenario.datatypes import Lane, LaneKind, LaneMap
+from diffplan.geometry import PolylineSizeError, resample_polyline
+from diffplan.scenario.datatypes import MAX_COORDINATE, Lane, LaneKind, LaneMap
 
 log = logging.getLogger(__name__)
 
 MAP_GLOB = "log_map_archive_*.json"
 LANE_KINDS = {"VEHICLE": LaneKind.VEHICLE, "BIKE": LaneKind.BIKE, "BUS": LaneKind.BUS}
+#: a lane key that is an integer id: ASCII digits only (str.isdigit also accepts "²", which int() refuses)
+_INT_KEY = re.compile(r"-?[0-9]{1,30}")
 
 
 @dataclass(frozen=True)
@@ -64,6 +68,10 @@ def _read_json(path: Path) -> dict[str, Any]:
     except json.JSONDecodeError as e:
         raise DataError(path, "json", f"line {e.lineno} column {e.colno}",
                         f"invalid or truncated JSON: {e.msg}") from None
+    except RecursionError:
+        raise DataError(path, "json", "nesting", "nested too deeply to be a map archive") from None
+    except ValueError as e:  # e.g. an integer beyond Python's int max str digits
+        raise DataError(path, "json", None, f"unreadable value: {' '.join(str(e).split())[:120]}") from None
     if not isinstance(data, dict):
         raise DataError(path, "json", type(data).__name__, "top level is not an object")
     return data
@@ -93,6 +101,8 @@ def _points(path: Path, field: str, value: object, min_points: int = 2) -> NDArr
             c = p.get(axis)
             if not isinstance(c, int | float) or isinstance(c, bool) or not math.isfinite(c):
                 raise DataError(path, f"{field}[{i}].{axis}", c, "not a finite number")
+            if abs(c) > MAX_COORDINATE:
+                raise DataError(path, f"{field}[{i}].{axis}", c, f"beyond the plausible {MAX_COORDINATE:g} m")
             out[i, j] = c
     return out
 
@@ -128,7 +138,10 @@ def _parse_lane(path: Path, key: str, seg: object, known: set[int]) -> tuple[Lan
     left = _points(path, f"{f}.left_lane_boundary", seg.get("left_lane_boundary"))
     right = _points(path, f"{f}.right_lane_boundary", seg.get("right_lane_boundary"))
     stored = seg.get("centerline")
-    centre = midline(left, right) if stored is None else _points(path, f"{f}.centerline", stored)
+    try:
+        centre = midline(left, right) if stored is None else _points(path, f"{f}.centerline", stored)
+    except PolylineSizeError as e:
+        raise DataError(path, f"{f}.left_lane_boundary", e.value, e.reason) from None
     kind = LANE_KINDS.get(seg.get("lane_type"))  # type: ignore[arg-type]
     if kind is None:
         raise DataError(path, f"{f}.lane_type", seg.get("lane_type"), f"expected one of {sorted(LANE_KINDS)}")
@@ -166,10 +179,13 @@ def _drivable(path: Path, key: str, item: object) -> list[shapely.Polygon]:
     if not isinstance(item, dict):
         raise DataError(path, f, type(item).__name__, "area is not an object")
     ring = _points(path, f"{f}.area_boundary", item.get("area_boundary"), min_points=3)
-    poly = shapely.Polygon(ring)
-    if poly.is_valid:
-        return [poly]
-    fixed = shapely.make_valid(poly)
+    try:
+        poly = shapely.Polygon(ring)
+        if poly.is_valid:
+            return [poly]
+        fixed = shapely.make_valid(poly)
+    except (GEOSException, ValueError) as e:
+        raise DataError(path, f"{f}.area_boundary", len(ring), f"not a polygon ring: {e}") from None
     return [g for g in shapely.get_parts(fixed) if isinstance(g, shapely.Polygon) and not g.is_empty]
 
 
@@ -178,7 +194,7 @@ def load_map(path: Path) -> AV2Map:
     path = Path(path)
     data = _read_json(path)
     segments = _section(path, data, "lane_segments")
-    known = {int(k) for k in segments if k.lstrip("-").isdigit()}
+    known = {int(k) for k in segments if _INT_KEY.fullmatch(k)}
     lanes: dict[str, Lane] = {}
     dropped = 0
     for key, seg in segments.items():

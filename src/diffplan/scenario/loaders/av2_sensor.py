@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 
 from diffplan.errors import DataError
 from diffplan.scenario.datatypes import DT, AgentTracks, AgentType, DataValidationError, Metadata, Scenario
-from diffplan.scenario.loaders.av2 import AV2_EGO_LENGTH, AV2_EGO_WIDTH, read_columns
+from diffplan.scenario.loaders.av2 import AV2_EGO_LENGTH, AV2_EGO_WIDTH, check_grid_size, one_line, read_columns
 from diffplan.scenario.loaders.av2_map import find_map_file, load_map
 
 SOURCE = "av2-sensor"
@@ -78,13 +78,20 @@ def _read_feather(path: Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.
     import pyarrow as pa
     import pyarrow.feather as pf
 
+    kinds = {name: "OUS" if name in ("track_uuid", "category") else "iu" if name == "timestamp_ns" else "iuf"
+             for name in columns}
     try:
         table = pf.read_table(path)
+        cols = read_columns(path, table, columns, kinds)
     except (OSError, pa.ArrowException) as e:
-        raise DataError(path, "feather", None, f"cannot read: {e}") from None
-    cols = read_columns(path, table, columns)
+        raise DataError(path, "feather", None, f"cannot read: {one_line(e)}") from None
+    ts = cols["timestamp_ns"].astype(np.int64)
+    bad = np.flatnonzero(ts < 0)
+    if bad.size:  # ns since the epoch; a negative one (or a uint64 beyond int64) is corrupted
+        raise DataError(path, "timestamp_ns", int(ts[bad[0]]), f"negative at row {int(bad[0])}")
+    cols["timestamp_ns"] = ts
     for name in columns:
-        if name in ("track_uuid", "category", "timestamp_ns"):
+        if kinds[name] != "iuf":
             continue
         arr = cols[name].astype(np.float64)
         bad = np.flatnonzero(~np.isfinite(arr))
@@ -151,6 +158,8 @@ def _poses(folder: Path) -> tuple[NDArray[np.int64], NDArray[np.float64], NDArra
     path = folder / POSES
     cols = _read_feather(path, _POSE_COLUMNS)
     ts = cols["timestamp_ns"].astype(np.int64)
+    if len(ts) == 0:
+        raise DataError(path, "timestamp_ns", 0, "no ego poses (the file has no rows)")
     order = np.argsort(ts, kind="stable")
     rot = quat_to_matrix(_quats(path, cols))
     trans = np.stack([cols["tx_m"], cols["ty_m"], cols["tz_m"]], -1).astype(np.float64)
@@ -275,6 +284,9 @@ def load_recording(path: Path) -> Scenario:
         raise DataError(ann_path, "track_uuid", EGO_ID, "clashes with the ego track id")
     sweeps, grid_steps = _grid(ann_path, cols["timestamp_ns"].astype(np.int64))
     poses = _poses(folder)
+    # every grid step gets an ego pose, and the poses come at ~100 Hz: more steps than pose rows is corrupted
+    check_grid_size(ann_path, "timestamp_ns", len(np.unique(cols["track_uuid"])) + 1, int(grid_steps[-1]) + 1,
+                    len(poses[0]))
     tracks = _with_ego(_object_tracks(ann_path, cols, sweeps, grid_steps, poses),
                        _ego_track(sweeps, grid_steps, poses))
     map_file = find_map_file(folder)
