@@ -116,3 +116,47 @@ def test_bad_checkpoints_and_options_give_clear_errors(run_dir: Path, tmp_path: 
     with pytest.raises(DiffplanError, match="needs --checkpoint"):
         build_planner(PlannerSpec("learned"), road_scenario([(0.0, 0.0, 0.0, 5.0)]))
     assert PlannerModelConfig.from_json(CFG.to_json()) == CFG
+
+
+@pytest.mark.parametrize("device", ["bogus", "cuda:7", "meta", "cuda:x"])
+def test_bad_device_option_is_one_clear_line(run_dir: Path, device: str) -> None:
+    if device == "cuda:7" and torch.cuda.device_count() > 7:
+        pytest.skip("this machine has 8 GPUs")
+    with pytest.raises(DiffplanError, match=rf"option device='{device}'") as info:
+        LearnedPlanner.from_checkpoint(str(run_dir), device=device)
+    assert "\n" not in str(info.value)
+
+
+def test_checkpoint_config_is_validated_and_sized_before_building(run_dir: Path, tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """A config read from the weights file that is out of range, or declares a model far larger than
+    the weights present, is refused before any module is built."""
+    import diffplan.planning.learned as learned
+
+    built: list[PlannerModelConfig] = []
+    real = learned.PlannerModel
+
+    def spy(cfg: PlannerModelConfig) -> PlannerModel:
+        built.append(cfg)
+        return real(cfg)
+
+    monkeypatch.setattr(learned, "PlannerModel", spy)
+    from safetensors.torch import load_file, save_file
+
+    weights = load_file(str(run_dir / "model.safetensors"))
+    bad = {"heads": 0, "dim": 4096, "features.num_agents": 10**7, "features.query_radius": float("nan"),
+           "encoder_layers": 48, "refine": 1}
+    for key, value in bad.items():
+        cfg = CFG.to_dict()
+        scope, _, name = key.partition(".")
+        if name:
+            cfg[scope][name] = value
+        else:
+            cfg[key] = value
+        path = tmp_path / "model.safetensors"
+        save_file(weights, str(path), metadata={"model_config": json.dumps(cfg)})
+        with pytest.raises(CheckpointError) as info:
+            LearnedPlanner.from_checkpoint(str(path))
+        assert "\n" not in str(info.value)
+        assert (key.split(".")[-1] in str(info.value)) or "declares at least" in str(info.value), (key, info.value)
+    assert built == []

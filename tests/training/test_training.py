@@ -327,3 +327,137 @@ def test_module_plug_points_for_the_llm_and_the_optimizer() -> None:
     assert seen["tokens"][0] == 2 and seen["init"].shape == (2, 80, 4)
     assert torch.equal(out.best, direct.best)
     assert float(loss.plan) == 0.0 and float(loss.cost) == 2.0
+
+
+# ----------------------------------------------------------------------------- hostile input
+def test_config_validation_order_and_bounds() -> None:
+    """heads=0 used to raise ZeroDivisionError from ``dim % heads``; sizes read from a file are bounded."""
+    for bad in ({"heads": 0}, {"dim": 4096}, {"dim": 30}, {"dropout": float("nan")}, {"dim": 64.0},
+                {"features": {"num_agents": 10**7}}, {"features": {"query_radius": float("nan")}},
+                {"features": {"lane_points": True}}, {"refine_lm": {"max_iterations": 10**9}},
+                {"position_scale": 10**400}):
+        with pytest.raises(DataError) as info:
+            PlannerModelConfig.from_dict(bad, "cfg.json")
+        assert "\n" not in str(info.value)
+    with pytest.raises(DataError, match="query_radius"):
+        FeatureConfig(query_radius=float("inf"))
+
+
+def _state(path: Path) -> dict[str, Any]:
+    data: dict[str, Any] = json.loads((path / "state.json").read_text())
+    return data
+
+
+@pytest.mark.parametrize("text", ["[1, 2]", '"text"', '{"format": "diffplan-checkpoint/2", "checkpoint": [1]}',
+                                  "{" * 5000, '{"format": "diffplan-checkpoint/2", "chec', "\udcff"])
+def test_malformed_checkpoint_state_is_a_checkpoint_error(tmp_path: Path, text: str) -> None:
+    save_checkpoint_dir(_sample_checkpoint(), tmp_path / "c.ckpt")
+    (tmp_path / "c.ckpt" / "state.json").write_text(text, errors="surrogateescape")
+    with pytest.raises(CheckpointError) as info:
+        load_checkpoint_dir(tmp_path / "c.ckpt")
+    assert "\n" not in str(info.value)
+    with pytest.raises(CheckpointError):
+        latest_checkpoint(tmp_path)
+
+
+def test_checkpoint_state_is_checksummed(tmp_path: Path) -> None:
+    save_checkpoint_dir(_sample_checkpoint(), tmp_path / "c.ckpt")
+    state = _state(tmp_path / "c.ckpt")
+    assert len(state["state_sha256"]) == 64
+    state["checkpoint"]["global_step"] = 1000  # an edit that keeps the JSON valid
+    (tmp_path / "c.ckpt" / "state.json").write_text(json.dumps(state))
+    with pytest.raises(CheckpointError, match="state was altered or corrupted"):
+        load_checkpoint_dir(tmp_path / "c.ckpt")
+    # malformed markers behind a valid checksum (as a buggy writer could leave) are still one clear error
+    for tree in ({"x": {"__tuple__": 5}}, {"x": {"__dict__": [[1]]}}, {"x": {"__tensor__": [1]}},
+                 {"global_step": "7"}):
+        state = {"format": "diffplan-checkpoint/2", "tensors_sha256": state["tensors_sha256"], "num_tensors": 3,
+                 "checkpoint": tree}
+        from diffplan.training.checkpoint import _state_digest
+
+        state["state_sha256"] = _state_digest(state)
+        (tmp_path / "c.ckpt" / "state.json").write_text(json.dumps(state))
+        with pytest.raises(CheckpointError):
+            load_checkpoint_dir(tmp_path / "c.ckpt") if "global_step" not in tree else latest_checkpoint(tmp_path)
+
+
+def test_weights_config_larger_than_the_weights_is_refused(tmp_path: Path) -> None:
+    cfg = PlannerModelConfig(dim=32, heads=4, encoder_layers=1, decoder_layers=1, num_modes=2, fourier_bands=4)
+    big = PlannerModelConfig(dim=2048, heads=4, encoder_layers=48, decoder_layers=48, num_modes=2, fourier_bands=4)
+    path = save_weights(tmp_path / "model.safetensors", PlannerModel(cfg).state_dict(), big)
+    with pytest.raises(CheckpointError, match="declares at least"):
+        load_weights(path)
+    (tmp_path / "config.json").write_text("[1, 2]")
+    from safetensors.torch import save_file
+
+    save_file(PlannerModel(cfg).state_dict(), str(path))  # no config in the metadata: the sibling is read
+    with pytest.raises(CheckpointError, match="invalid"):
+        load_weights(path)
+
+
+def test_resume_with_a_malformed_run_config_is_one_line(cache: Path, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    save_checkpoint_dir({"global_step": 2}, run / "checkpoints" / "step=00000002.ckpt")
+    for text in ("[1, 2]", '"text"', '{"model": ', "\x00\xff"):
+        (run / "config.json").write_text(text, errors="surrogateescape")
+        assert main(["train", "--data", str(cache), "-o", str(run), "--resume", "--no-progress"]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "config.json" in err, err
+
+
+def test_a_run_that_failed_on_its_data_can_simply_be_rerun(cache: Path, tmp_path: Path,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """A train that fails on bad data leaves RUN/config.json but no checkpoint: not a started run."""
+    bad = tmp_path / "bad-cache"
+    bad.mkdir()
+    (bad / "manifest.json").write_text("[]")
+    run = tmp_path / "run"
+    args = ["train", "-o", str(run), "--no-progress", "--max-steps", "1", "--batch-size", "8",
+            "--set", "dim=32", "--set", "fourier_bands=8", "--set", "num_modes=4"]
+    assert main([*args, "--data", str(bad)]) == 2
+    assert "manifest" in capsys.readouterr().err
+    (run).mkdir(exist_ok=True)
+    (run / "config.json").write_text(json.dumps({"preset": "tiny", "model": {}, "train": {}}))  # left behind
+    assert main([*args, "--data", str(cache)]) == 0
+    assert "trained 1 steps" in capsys.readouterr().out
+
+
+def test_kill_9_of_the_cli_then_resume_continues_from_the_last_checkpoint(cache: Path, tmp_path: Path) -> None:
+    """SIGKILL of a real ``diffplan train`` process once its first checkpoint exists; --resume then starts
+    from that checkpoint's step (at most one interval lost) and finishes the run."""
+    import signal
+    import time
+
+    run = tmp_path / "run"
+    overrides = {**SMALL, "epochs": 5, "max_steps": 10, "checkpoint_every": 2}
+    cli = [sys.executable, "-m", "diffplan.cli", "train", "--preset", "tiny", "--data", str(cache), "-o", str(run),
+           "--no-progress", "--epochs", "5", "--max-steps", "10", "--checkpoint-every", "2", "--batch-size", "8",
+           *(a for k in ("dim", "fourier_bands", "num_modes") for a in ("--set", f"{k}={SMALL[k]}"))]
+    env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
+    proc = subprocess.Popen(cli, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + 120
+        while latest_checkpoint(run / "checkpoints") is None:
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:] if proc.stderr else ""
+            assert time.monotonic() < deadline, "no checkpoint within 120 s"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert not (run / "model.safetensors").exists()
+    last = latest_checkpoint(run / "checkpoints")
+    assert last is not None
+    step = load_checkpoint_dir(last)["global_step"]  # whole and verified: nothing half-written
+    assert step >= 2 and step % 2 == 0
+    with pytest.raises(DiffplanError, match="already holds a run"):  # a started run is never overwritten
+        train("tiny", cache, run, overrides, progress=False)
+    cap = _Capture()
+    result = train("tiny", cache, run, overrides, resume=True, progress=False, callbacks=[cap])
+    assert cap.step == step and result.resumed_from == last
+    assert result.global_step == 10 and (run / "model.safetensors").is_file()

@@ -10,6 +10,7 @@ reference line. Padding is zeros with the matching mask False.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
@@ -17,8 +18,21 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from diffplan.errors import DataError
+
 EGO_STATE = ("x", "y", "heading", "v", "a", "yaw_rate", "steering")  #: ego_state channels
 AGENT_STATE = ("x", "y", "heading", "vx", "vy", "length", "width")  #: agent_history channels
+
+
+#: (low, high) of each FeatureConfig field: sizes are in [low, high], distances (m) in (low, high]; far
+#: beyond PLUTO's sizes (20 agents, 48 lanes, 120 reference points) yet small enough that one sample stays
+#: a few MB
+FEATURE_BOUNDS: dict[str, tuple[float, float]] = {
+    "num_agents": (1, 512), "history_steps": (1, 200), "future_steps": (1, 400), "query_radius": (0.0, 1000.0),
+    "num_lanes": (1, 1024), "lane_points": (2, 200), "num_crosswalks": (1, 256), "crosswalk_points": (3, 200),
+    "num_ref_lines": (1, 64), "ref_points": (2, 2000), "ref_spacing": (0.0, 10.0),
+}
+_FLOAT_FIELDS = ("query_radius", "ref_spacing")
 
 
 @dataclass(frozen=True)
@@ -34,6 +48,22 @@ class FeatureConfig:
     num_ref_lines: int = 6
     ref_points: int = 120  # S
     ref_spacing: float = 1.0  # metres between reference-line points (S * spacing = 120 m)
+
+    def __post_init__(self) -> None:
+        """Every size is an int and every distance a finite float within ``FEATURE_BOUNDS``: a config
+        read from a checkpoint or a cache manifest sizes arrays and the planner's view, so a corrupted one
+        (num_agents=10^7, query_radius=NaN) must fail here, not allocate gigabytes or plan blind."""
+        for name, (lo, hi) in FEATURE_BOUNDS.items():
+            value = getattr(self, name)
+            is_int = isinstance(value, int | np.integer) and not isinstance(value, bool | np.bool_)
+            if name in _FLOAT_FIELDS:
+                ok = (is_int or isinstance(value, float | np.floating)) and math.isfinite(value) and lo < value <= hi
+                what = f"a finite number in ({lo:g}, {hi:g}]"
+            else:
+                ok = is_int and lo <= value <= hi
+                what = f"an integer in [{lo}, {hi}]"
+            if not ok:
+                raise DataError("FeatureConfig", name, value, f"must be {what}")
 
 
 @dataclass(frozen=True, eq=False)

@@ -9,6 +9,7 @@ the ``LMConfig`` of the differentiable refinement (M2, SPEC §7; ``refine_lm.<na
 from __future__ import annotations
 
 import json
+import math
 import typing
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
@@ -24,6 +25,17 @@ REFINE_ABLATIONS = ("R0", "R1", "R2", "R3")
 #: scene-independent weights), "ego" = the encoder's ego token (scene-dependent weights)
 REFINE_CONTEXTS = ("constant", "ego")
 _NESTED = ("features", "refine_lm")
+#: [low, high] of every number of PlannerModelConfig. The highs are far beyond PLUTO's sizes (D 128,
+#: 4 + 4 layers, 12 modes) yet keep a model within a few GB: a checkpoint's config is bounded before
+#: a module is built from it (dim=4096 in a 2 MB file would otherwise allocate > 4 GB first).
+SIZE_BOUNDS: dict[str, tuple[float, float]] = {
+    "dim": (1, 2048), "encoder_layers": (1, 48), "decoder_layers": (1, 48), "heads": (1, 64),
+    "num_modes": (1, 256), "mlp_ratio": (1, 16), "drop_path": (0.0, 1.0), "dropout": (0.0, 1.0),
+    "fourier_bands": (1, 1024), "ego_state_dropout": (0.0, 1.0), "agent_types": (1, 64), "lane_kinds": (1, 64),
+    "light_states": (1, 64), "position_scale": (1e-6, 1e6), "speed_scale": (1e-6, 1e6), "semantic_dim": (0, 16384),
+    "refine_grad_bound": (0.0, 1e6),
+}
+_KIND_NAMES = {bool: "true or false", str: "a string", int: "an integer", float: "a finite number"}
 
 
 @dataclass(frozen=True)
@@ -57,37 +69,46 @@ class PlannerModelConfig:
     refine_lm: LMConfig = field(default_factory=LMConfig)
 
     def __post_init__(self) -> None:
-        checks = {
-            "dim": self.dim > 0 and self.dim % self.heads == 0,
-            "heads": self.heads > 0,
-            "refine_grad_bound": self.refine_grad_bound >= 0,
-            "encoder_layers": self.encoder_layers >= 1,
-            "decoder_layers": self.decoder_layers >= 1,
-            "num_modes": self.num_modes >= 1,
-            "mlp_ratio": self.mlp_ratio >= 1,
-            "drop_path": 0.0 <= self.drop_path < 1.0,
-            "dropout": 0.0 <= self.dropout < 1.0,
-            "fourier_bands": self.fourier_bands >= 1,
-            "ego_state_dropout": 0.0 <= self.ego_state_dropout <= 1.0,
-            "semantic_dim": self.semantic_dim >= 0,
-            "position_scale": self.position_scale > 0,
-            "speed_scale": self.speed_scale > 0,
-        }
-        for name, ok in checks.items():
+        """Types first, then ranges (``heads`` before ``dim % heads``), then the LM config: a config read
+        from a checkpoint sizes every module, so a corrupted one must fail here, before anything is built."""
+        for f in fields(self):
+            if f.name in _NESTED:
+                continue
+            value = getattr(self, f.name)
+            kind = _HINTS[f.name]
+            ok = (isinstance(value, bool) if kind is bool else isinstance(value, str) if kind is str
+                  else isinstance(value, int) and not isinstance(value, bool) if kind is int
+                  else isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value))
             if not ok:
-                raise DataError("PlannerModelConfig", name, getattr(self, name), "out of range "
-                                "(dim must be a positive multiple of heads, rates in [0, 1))")
+                raise DataError("PlannerModelConfig", f.name, value, f"must be {_KIND_NAMES[kind]}")
+        for name, (lo, hi) in SIZE_BOUNDS.items():
+            if not lo <= getattr(self, name) <= hi:
+                raise DataError("PlannerModelConfig", name, getattr(self, name), f"must be in [{lo:g}, {hi:g}]")
+        if self.dim % self.heads:
+            raise DataError("PlannerModelConfig", "dim", self.dim, f"must be a multiple of heads={self.heads}")
+        rates = {"drop_path": self.drop_path < 1.0, "dropout": self.dropout < 1.0}
+        for name, ok in rates.items():
+            if not ok:
+                raise DataError("PlannerModelConfig", name, getattr(self, name), "a rate must be in [0, 1)")
         choices = {"refine_categories": REFINE_ABLATIONS, "refine_weight_context": REFINE_CONTEXTS}
         for name, known in choices.items():
             if getattr(self, name) not in known:
                 raise DataError("PlannerModelConfig", name, getattr(self, name), f"must be one of {', '.join(known)}")
+        if not isinstance(self.features, FeatureConfig) or not isinstance(self.refine_lm, LMConfig):
+            raise DataError("PlannerModelConfig", "features", type(self.features).__name__,
+                            "features and refine_lm must be a FeatureConfig and an LMConfig")
         lm = self.refine_lm
-        lm_checks = {"max_iterations": lm.max_iterations >= 1, "step_size": lm.step_size > 0,
+        for f in fields(lm):
+            value = getattr(lm, f.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise DataError("PlannerModelConfig", f"refine_lm.{f.name}", value, "must be finite")
+        lm_checks = {"max_iterations": 1 <= lm.max_iterations <= 1000, "step_size": lm.step_size > 0,
                      "damping": lm.damping > 0, "abs_err_tolerance": lm.abs_err_tolerance >= 0,
                      "rel_err_tolerance": lm.rel_err_tolerance >= 0, "damping_eps": lm.damping_eps >= 0,
                      "up_damping_ratio": lm.up_damping_ratio > 1, "down_damping_ratio": lm.down_damping_ratio > 1,
-                     "max_all_reject_attempts": lm.max_all_reject_attempts >= 1,
-                     "dense_max_batch": lm.dense_max_batch >= 0, "steps_per_block": lm.steps_per_block >= 2}
+                     "max_all_reject_attempts": 1 <= lm.max_all_reject_attempts <= 1000,
+                     "dense_max_batch": 0 <= lm.dense_max_batch <= 1 << 20,
+                     "steps_per_block": 2 <= lm.steps_per_block <= 10_000}
         for name, ok in lm_checks.items():
             if not ok:
                 raise DataError("PlannerModelConfig", f"refine_lm.{name}", getattr(lm, name), "out of range")
@@ -171,9 +192,13 @@ def _typed_fields(cls: type, data: dict[str, Any], source: str, prefix: str = ""
             raise DataError(source, prefix + key, value, "must be an integer")
         if kind is float and (isinstance(value, bool) or not isinstance(value, int | float)):
             raise DataError(source, prefix + key, value, "must be a number")
+        if kind is float and isinstance(value, int) and abs(value) > 1e300:
+            raise DataError(source, prefix + key, value, "must be a finite number")
         out[key] = kind(value)
     return out
 
+
+_HINTS: dict[str, type] = {k: v for k, v in typing.get_type_hints(PlannerModelConfig).items() if k not in _NESTED}
 
 PRESETS: dict[str, PlannerModelConfig] = {
     # small enough to train on two CPU cores in minutes and to plan in a few ms per step

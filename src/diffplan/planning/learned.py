@@ -108,7 +108,7 @@ class LearnedPlanner(Planner):
         from diffplan.training.checkpoint import load_weights
 
         opts = dict(options)
-        device = _option(opts, "device", str, "cpu")
+        device = _device(_option(opts, "device", str, "cpu"))
         threads = _option(opts, "threads", int, 1)
         llm = _option(opts, "llm", str, None)
         schedule = _option(opts, "schedule", str, None)
@@ -199,6 +199,28 @@ class LearnedPlanner(Planner):
     def refine_stats(self) -> RefineStats | None:
         """Refinement calls and fallbacks to the unrefined candidate so far (None without refinement)."""
         return self.refinement.stats if self.refinement is not None else None
+
+
+def _device(text: str) -> str:
+    """The ``device`` option, checked against the devices this machine has (a one-line error, not a
+    torch traceback at the first tensor moved there)."""
+    try:
+        dev = torch.device(text.strip())
+    except (RuntimeError, ValueError):
+        raise DiffplanError(f"learned planner option device={text!r} is not a device (cpu, cuda[:N], mps)") from None
+    if dev.type == "cuda":
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise DiffplanError(f"learned planner option device={text!r}: this machine has no CUDA device")
+        if dev.index is not None and dev.index >= count:
+            raise DiffplanError(f"learned planner option device={text!r}: this machine has {count} CUDA device(s) "
+                                f"(cuda:0..cuda:{count - 1})")
+    elif dev.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise DiffplanError(f"learned planner option device={text!r}: MPS is not available on this machine")
+    elif dev.type != "cpu":
+        raise DiffplanError(f"learned planner option device={text!r}: only cpu, cuda[:N] and mps are supported")
+    return str(dev)
 
 
 def _switch(text: str) -> bool | None:

@@ -3,10 +3,11 @@
 ``SafetensorsCheckpointIO`` is a Lightning ``CheckpointIO``: a checkpoint ``NAME.ckpt`` is a
 directory holding ``tensors.safetensors`` (every tensor of Lightning's checkpoint dict: weights,
 optimizer moments, step counters) and ``state.json`` (the rest: loop state, counters,
-hyper-parameters, with references to the tensors and the sha256 of the tensor file). It is
-written into a temporary sibling directory and renamed into place, so a kill -9 leaves either the
-previous checkpoint or the new one, never half of one. Loading checks the checksum first; a
-missing, truncated or altered checkpoint raises ``CheckpointError``.
+hyper-parameters, with references to the tensors, the sha256 of the tensor file and the sha256 of
+the state itself). It is written into a temporary sibling directory, fsynced and renamed into
+place (the directory fsynced too), so a kill -9 leaves either the previous checkpoint or the new
+one, never half of one. Loading checks both checksums first; a missing, truncated, altered or
+malformed checkpoint raises ``CheckpointError``.
 
 Final weights are a plain ``model.safetensors`` whose metadata carries the model config JSON.
 """
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import uuid
@@ -30,7 +32,8 @@ from safetensors.torch import load_file, save_file
 from diffplan.errors import CheckpointError, DataError
 from diffplan.model.config import PlannerModelConfig
 
-FORMAT = "diffplan-checkpoint/1"
+FORMAT = "diffplan-checkpoint/2"  #: /2 adds ``state_sha256``
+_OLD_FORMATS = ("diffplan-checkpoint/1",)  #: still read (their state has no checksum of its own)
 WEIGHTS_FORMAT = "diffplan-planner-weights/1"
 STATE_FILE = "state.json"
 TENSOR_FILE = "tensors.safetensors"
@@ -70,23 +73,36 @@ class _Encoder:
 
 
 def _decode(obj: Any, tensors: dict[str, torch.Tensor], where: str) -> Any:
+    try:
+        return _decode_tree(obj, tensors, where)
+    except (TypeError, ValueError, RecursionError) as exc:  # malformed markers, e.g. {"__tuple__": 5}
+        raise CheckpointError(f"{where}: malformed checkpoint state ({type(exc).__name__}: {exc})"[:400]) from None
+
+
+def _decode_tree(obj: Any, tensors: dict[str, torch.Tensor], where: str) -> Any:
     if isinstance(obj, list):
-        return [_decode(v, tensors, where) for v in obj]
+        return [_decode_tree(v, tensors, where) for v in obj]
     if not isinstance(obj, dict):
         return obj
     if len(obj) == 1:
         (key, val), = obj.items()
         if key == "__tensor__":
-            if val not in tensors:
+            if not isinstance(val, str) or val not in tensors:
                 raise CheckpointError(f"{where}: tensor {val!r} is missing from {TENSOR_FILE}")
             return tensors[val]
         if key == "__tuple__":
-            return tuple(_decode(v, tensors, where) for v in val)
+            if not isinstance(val, list):
+                raise TypeError(f"__tuple__ holds a {type(val).__name__}, not a list")
+            return tuple(_decode_tree(v, tensors, where) for v in val)
         if key == "__path__":
+            if not isinstance(val, str):
+                raise TypeError(f"__path__ holds a {type(val).__name__}, not a string")
             return Path(val)
         if key == "__dict__":
-            return {_decode(k, tensors, where): _decode(v, tensors, where) for k, v in val}
-    return {k: _decode(v, tensors, where) for k, v in obj.items()}
+            if not isinstance(val, list):
+                raise TypeError(f"__dict__ holds a {type(val).__name__}, not a list of pairs")
+            return {_decode_tree(k, tensors, where): _decode_tree(v, tensors, where) for k, v in val}
+    return {k: _decode_tree(v, tensors, where) for k, v in obj.items()}
 
 
 def _sha256(path: Path) -> str:
@@ -107,7 +123,15 @@ def _tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
+def _state_digest(state: dict[str, Any]) -> str:
+    """sha256 of a state's content (everything but the digest itself), canonically serialised: JSON
+    floats round-trip exactly, so the digest of the parsed state equals that of the written one."""
+    body = {k: v for k, v in state.items() if k != "state_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
 def _fsync(path: Path) -> None:
+    """fsync a file, or a directory (so that a rename into it survives a crash)."""
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -128,14 +152,17 @@ def save_checkpoint_dir(checkpoint: dict[str, Any], path: str | Path) -> Path:
         save_file(enc.tensors, str(tmp / TENSOR_FILE))
         state = {"format": FORMAT, "tensors_sha256": _sha256(tmp / TENSOR_FILE), "num_tensors": len(enc.tensors),
                  "checkpoint": tree}
+        state["state_sha256"] = _state_digest(state)
         (tmp / STATE_FILE).write_text(json.dumps(state))
         for name in (TENSOR_FILE, STATE_FILE):
             _fsync(tmp / name)
+        _fsync(tmp)
         old = None
         if final.exists():
             old = final.parent / f".{final.name}.old-{uuid.uuid4().hex[:8]}"
             final.rename(old)
         tmp.rename(final)
+        _fsync(final.parent)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
@@ -152,10 +179,15 @@ def read_checkpoint_state(path: str | Path) -> dict[str, Any]:
                               "it is missing or was not written completely")
     try:
         state = json.loads((p / STATE_FILE).read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CheckpointError(f"{p / STATE_FILE}: corrupted checkpoint state ({exc})") from exc
-    if not isinstance(state, dict) or state.get("format") != FORMAT or "checkpoint" not in state:
-        raise CheckpointError(f"{p / STATE_FILE}: not a {FORMAT} checkpoint")
+    except (ValueError, UnicodeDecodeError, RecursionError, OSError) as exc:  # JSONDecodeError is a ValueError
+        raise CheckpointError(f"{p / STATE_FILE}: corrupted checkpoint state ({type(exc).__name__}: "
+                              f"{' '.join(str(exc).split())[:200]})") from None
+    if (not isinstance(state, dict) or state.get("format") not in (FORMAT, *_OLD_FORMATS)
+            or not isinstance(state.get("checkpoint"), dict)):
+        raise CheckpointError(f"{p / STATE_FILE}: not a {FORMAT} checkpoint (its JSON is not a checkpoint state)")
+    if state["format"] == FORMAT and state.get("state_sha256") != _state_digest(state):
+        raise CheckpointError(f"{p / STATE_FILE}: checksum mismatch, the checkpoint state was altered or corrupted "
+                              "(delete the checkpoint to resume from an earlier one)")
     return state
 
 
@@ -176,7 +208,10 @@ def load_checkpoint_dir(path: str | Path, device: str | torch.device = "cpu") ->
 
 
 def checkpoint_step(path: str | Path) -> int:
-    return int(read_checkpoint_state(path)["checkpoint"].get("global_step", -1))
+    step = read_checkpoint_state(path)["checkpoint"].get("global_step", -1)
+    if not isinstance(step, int) or isinstance(step, bool):
+        raise CheckpointError(f"{Path(path) / STATE_FILE}: global_step={step!r} is not an integer")
+    return step
 
 
 def latest_checkpoint(directory: str | Path) -> Path | None:
@@ -236,6 +271,7 @@ def save_weights(path: str | Path, state_dict: dict[str, torch.Tensor], cfg: Pla
                                                "tensors_sha256": _tensor_digest(tensors)})
         _fsync(tmp)
         os.replace(tmp, final)
+        _fsync(final.parent)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -248,26 +284,50 @@ def _config_from(meta: dict[str, str] | None, sibling: Path, source: Path) -> Pl
             return PlannerModelConfig.from_json(meta["model_config"], str(source))
         if sibling.is_file():
             run = json.loads(sibling.read_text())
+            if not isinstance(run, dict):
+                raise DataError(sibling, "<root>", type(run).__name__, "a run config must be a JSON object")
             return PlannerModelConfig.from_dict(run.get("model", run), str(sibling))
-    except (DataError, json.JSONDecodeError) as exc:
-        raise CheckpointError(f"{source}: its model config is invalid ({exc})") from exc
+    except (DataError, ValueError, UnicodeDecodeError, RecursionError, OSError) as exc:
+        raise CheckpointError(f"{source}: its model config is invalid ({' '.join(str(exc).split())[:300]})") from None
     raise CheckpointError(f"{source}: no model config (neither in the file's metadata nor in {sibling})")
+
+
+def min_parameters(cfg: PlannerModelConfig) -> int:
+    """A lower bound on the parameter count of ``PlannerModel(cfg)`` (attention and MLP matrices of
+    every layer, the Fourier embeddings and the semantic projection; the real count is 2-9x this)."""
+    layers = cfg.encoder_layers + cfg.decoder_layers
+    return layers * (4 + 2 * cfg.mlp_ratio) * cfg.dim**2 + 12 * cfg.fourier_bands * cfg.dim + cfg.semantic_dim * cfg.dim
+
+
+def check_weights_fit(cfg: PlannerModelConfig, numel: int, source: str | Path) -> None:
+    """Refuse a config that declares a model larger than the weights present, before any module is
+    built from it (the config is read from the file, so it could ask for gigabytes)."""
+    need = min_parameters(cfg)
+    if need > numel:
+        raise CheckpointError(f"{source}: the model config declares at least {need} parameters (dim={cfg.dim}, "
+                              f"{cfg.encoder_layers}+{cfg.decoder_layers} layers), the weights hold only {numel}")
 
 
 def load_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], PlannerModelConfig]:
     """Model weights and config from a RUN directory, a ``.safetensors`` file or a training
-    checkpoint directory (``*.ckpt``)."""
+    checkpoint directory (``*.ckpt``). The config is validated and checked against the size of the
+    weights before anything is built from it (``check_weights_fit``)."""
     p = Path(path)
     if p.is_dir() and (p / STATE_FILE).exists():
         ckpt = load_checkpoint_dir(p)
         hparams = ckpt.get("hyper_parameters", {})
-        if "model" not in hparams:
+        if not isinstance(hparams, dict) or not isinstance(hparams.get("model"), dict):
             raise CheckpointError(f"{p}: the checkpoint's hyper-parameters hold no model config")
         try:
             cfg = PlannerModelConfig.from_dict(hparams["model"], str(p))
         except DataError as exc:
             raise CheckpointError(f"{p}: its model config is invalid ({exc})") from exc
-        weights = {k.removeprefix("model."): v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+        state = ckpt.get("state_dict")
+        if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+            raise CheckpointError(f"{p}: the checkpoint holds no state_dict of tensors")
+        weights = {k.removeprefix("model."): v for k, v in state.items()
+                   if isinstance(k, str) and k.startswith("model.")}
+        check_weights_fit(cfg, sum(v.numel() for v in weights.values()), p)
         return weights, cfg
     if p.is_dir():
         p = p / WEIGHTS_FILE
@@ -277,10 +337,13 @@ def load_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], PlannerMode
     try:
         with safe_open(str(p), "pt") as f:
             meta = f.metadata()
+            numel = sum(math.prod(f.get_slice(k).get_shape()) for k in f.keys())  # noqa: SIM118  (the header only)
+        cfg = _config_from(meta, p.parent / CONFIG_FILE, p)
+        check_weights_fit(cfg, numel, p)
         weights = load_file(str(p))
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"{p}: corrupted or truncated weights file ({exc})") from exc
     expected = (meta or {}).get("tensors_sha256")
     if expected is not None and _tensor_digest(weights) != expected:
         raise CheckpointError(f"{p}: checksum mismatch, the weights file is corrupted")
-    return weights, _config_from(meta, p.parent / CONFIG_FILE, p)
+    return weights, cfg

@@ -7,6 +7,9 @@
 
 A checkpoint is written every ``checkpoint_every`` optimizer steps, so a run killed at any moment
 (kill -9 included) resumes with ``resume=True`` from the last one and repeats at most one interval.
+A run directory holding a config but neither a checkpoint nor final weights never got going (it
+failed on its data, or was killed before its first checkpoint): it counts as not started, so the
+same command simply runs again.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from lightning.fabric.utilities.rank_zero import rank_zero_only
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, Logger
 
-from diffplan.errors import DiffplanError
+from diffplan.errors import DataError, DiffplanError
 from diffplan.model.config import PlannerModelConfig
 from diffplan.model.config import preset as model_preset
 from diffplan.training.checkpoint import (
@@ -57,9 +60,34 @@ class TrainResult:
 
 
 def write_json_atomic(path: Path, data: dict[str, Any]) -> None:
+    """Temp file, fsync, rename, fsync of the folder: after a crash the old or the new file, whole."""
     tmp = path.parent / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    try:
+        with tmp.open("w") as f:
+            f.write(json.dumps(data, indent=2, sort_keys=True))
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def read_json_object(path: Path, what: str) -> dict[str, Any]:
+    """A JSON file that must hold an object; anything else (truncated, a list, binary) is a DataError."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise DataError(path, what, str(path), f"cannot read: {exc.strerror or exc}") from None
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # JSONDecodeError is a ValueError
+        raise DataError(path, what, type(exc).__name__, f"not valid JSON: {' '.join(str(exc).split())[:160]}") from None
+    if not isinstance(data, dict):
+        raise DataError(path, what, type(data).__name__, "must be a JSON object")
+    return data
 
 
 def _feature_config_of_cache(data_dir: Path) -> dict[str, Any] | None:
@@ -67,10 +95,7 @@ def _feature_config_of_cache(data_dir: Path) -> dict[str, Any] | None:
     manifest = data_dir / "manifest.json"
     if not manifest.is_file():
         return None
-    try:
-        options = json.loads(manifest.read_text()).get("options", {})
-    except json.JSONDecodeError:
-        return None
+    options = read_json_object(manifest, "manifest").get("options", {})
     feat = options.get("features") if isinstance(options, dict) else None
     return feat if isinstance(feat, dict) else None
 
@@ -87,12 +112,19 @@ def resolve_configs(preset: str, overrides: dict[str, Any],
     return model_cfg, train_cfg
 
 
+def started(run: Path) -> bool:
+    """Whether a run directory holds a run that got going: a checkpoint or final weights."""
+    ckpts = run / "checkpoints"
+    has_ckpt = ckpts.is_dir() and any(c.is_dir() and not c.name.startswith(".") for c in ckpts.glob("*.ckpt"))
+    return has_ckpt or (run / WEIGHTS_FILE).exists()
+
+
 def _prepare_run_dir(run: Path, record: dict[str, Any], resume: bool) -> None:
     cfg_path = run / CONFIG_FILE
-    if cfg_path.exists():
+    if cfg_path.exists() and started(run):
         if not resume:
             raise DiffplanError(f"{run} already holds a run; pass --resume to continue it or choose another -o")
-        stored = json.loads(cfg_path.read_text())
+        stored = read_json_object(cfg_path, "config")
         diff = [k for k in ("model", "train") if stored.get(k) != record[k]]
         if diff:
             raise DiffplanError(f"{run}: --resume with a different {' and '.join(diff)} config than the stored run "
@@ -148,7 +180,7 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
     weights = run / WEIGHTS_FILE
     if trainer.is_global_zero:
         save_weights(weights, module.model.state_dict(), model_cfg)
-        stored = json.loads((run / CONFIG_FILE).read_text())
+        stored = read_json_object(run / CONFIG_FILE, "config")
         stored["result"] = {"global_step": trainer.global_step, "epochs_done": trainer.current_epoch,
                             "resumed_from": str(ckpt) if ckpt else None, "metrics": metrics}
         write_json_atomic(run / CONFIG_FILE, stored)
