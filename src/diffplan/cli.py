@@ -32,11 +32,18 @@ def _data_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--format", dest="fmt", help=fmt_help)
     p.set_defaults(func="diffplan.commands.data:render_cmd")
 
-    p = dsub.add_parser("generate-sumo", help="generate the embedded default data with Eclipse SUMO")
+    p = dsub.add_parser("generate-sumo", help="generate SUMO traffic: one recording, many, or a fixed benchmark")
     p.add_argument("-o", "--output", type=Path, help="output folder (required unless --list-networks)")
-    p.add_argument("--network", default=None, help="network name (see --list-networks)")
-    p.add_argument("--minutes", type=float, default=2.0)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--network", nargs="+", default=None, metavar="NAME",
+                   help="network names (see --list-networks; generated ones as grid-3), or all (default: ingolstadt)")
+    p.add_argument("--seed", type=int, default=None, help="one traffic seed (default 0)")
+    p.add_argument("--seeds", nargs="+", default=None, metavar="SEEDS",
+                   help="traffic seeds: integers or inclusive ranges, e.g. 0-49 or 0 1 2")
+    p.add_argument("--minutes", type=float, default=None, help="logged minutes per recording (default 2)")
+    p.add_argument("--benchmark", choices=("train", "test"), default=None,
+                   help="generate exactly the fixed SUMO train or test benchmark (no --network/--seeds/--minutes)")
+    p.add_argument("--workers", type=int, default=1, help="SUMO processes running in parallel")
+    p.add_argument("--no-progress", action="store_true")
     p.add_argument("--list-networks", action="store_true")
     p.set_defaults(func="diffplan.commands.data:generate_sumo_cmd")
 
