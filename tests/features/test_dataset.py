@@ -259,7 +259,7 @@ def test_bad_inputs(data_dir: Path, cache: Path, tmp_path: Path) -> None:
     with pytest.raises(DataError, match="not a dataset cache"):
         build_dataset([data_dir], precious)
     assert (precious / "notes.txt").exists()
-    with pytest.raises(DataError, match="no recordings"):
+    with pytest.raises(DataError, match="no recording"):
         build_dataset([precious], tmp_path / "x", fmt="sumo")
     with pytest.raises(DataError, match="augment"):
         build_dataset([data_dir], tmp_path / "y", augment="everything")

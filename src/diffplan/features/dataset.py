@@ -260,8 +260,10 @@ def _build_recording(tmp: Path, i: int, rec: dict[str, Any], chunk_size: int, au
     for spec in specs:
         scn = recenter(log, spec, aug)
         k, row = writer.add(features_from_scenario(scn, spec.subject_id, spec.step, scn.route, cfg))
-        samples.append({"id": f"{source}:{name}:{spec.subject_id}:{spec.step}", "source": source,
-                        "recording": name, "subject_id": spec.subject_id, "step": spec.step,
+        # the log id, not only the recording: a recording may come as several logs (CommonRoad's
+        # joined windows), and a vehicle seen in two of them must give two sample ids
+        samples.append({"id": f"{source}:{log.id}:{spec.subject_id}:{spec.step}", "source": source,
+                        "recording": name, "log": log.id, "subject_id": spec.subject_id, "step": spec.step,
                         "time_s": round(float(log.timestamps[spec.step]), 3), "augmented": spec.augmented,
                         "rule": spec.rule, "behaviours": list(spec.behaviours),
                         "distance_m": round(spec.distance_m, 3), "chunk": k, "row": row})
