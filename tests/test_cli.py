@@ -115,6 +115,22 @@ def test_inspect_prints_tracks_lanes_and_scenarios(data_root: Path) -> None:
         assert word in res.stdout
 
 
+def test_inspect_shows_each_dataset_as_its_source_and_skips_bad_recordings_when_asked(data_root: Path,
+                                                                                     tmp_path: Path) -> None:
+    import shutil
+
+    src = sorted((data_root / "womd").glob("*.pkl"))
+    if not src:
+        pytest.skip("no Waymo scenarios in the shared data")
+    shutil.copy(src[0], tmp_path / src[0].name)
+    (tmp_path / "sd_waymo_v1.2_broken.pkl").write_bytes(src[0].read_bytes()[:1000])
+    res = run_cli("data", "inspect", str(tmp_path))
+    assert res.returncode == 2 and "sd_waymo_v1.2_broken.pkl" in res.stderr
+    res = run_cli("data", "inspect", str(tmp_path), "--skip-bad")
+    assert res.returncode == 0, res.stderr
+    assert "waymo" in res.stdout and "skipped" in res.stdout and "sd_waymo_v1.2_broken.pkl" in res.stdout
+
+
 @pytest.mark.slow
 def test_render_writes_a_png(data_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "scene.png"

@@ -22,6 +22,7 @@ def _data_parser(sub: argparse._SubParsersAction) -> None:
     p = dsub.add_parser("inspect", help="summarise a dataset root, recording or file")
     p.add_argument("path", type=Path)
     p.add_argument("--format", dest="fmt", help=fmt_help)
+    p.add_argument("--skip-bad", action="store_true", help="leave out recordings that do not load (listed)")
     p.set_defaults(func="diffplan.commands.data:inspect_cmd")
 
     p = dsub.add_parser("render", help="bird's-eye view of a scenario (or of a whole log) as PNG")
@@ -30,6 +31,7 @@ def _data_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", type=Path, required=True)
     p.add_argument("--step", type=int, default=None, help="time step to draw (default: the current step)")
     p.add_argument("--format", dest="fmt", help=fmt_help)
+    p.add_argument("--skip-bad", action="store_true", help="leave out recordings that do not load")
     p.set_defaults(func="diffplan.commands.data:render_cmd")
 
     p = dsub.add_parser("generate-sumo", help="generate SUMO traffic: one recording, many, or a fixed benchmark")

@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import re
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from rich.markup import escape
 from rich.table import Table
+from tqdm import tqdm
 
 from diffplan.errors import DataError
 from diffplan.evaluation.report import wide_console
@@ -21,8 +23,22 @@ if TYPE_CHECKING:
     from diffplan.scenario.sumo_corpus import Job, Outcome
 
 
-def _logs(path: Path, fmt: str | None) -> list[tuple[str, Scenario]]:
-    return [(name, get_loader(name).load_recording(rec)) for name, rec in find_recordings(path, fmt)]
+def _logs(path: Path, fmt: str | None, skip_bad: bool = False,
+          skipped: list[str] | None = None) -> Iterator[tuple[str, Scenario]]:
+    """(format, log) for every recording under ``path``, loaded one at a time (a dataset root may
+    hold more logs than fit in memory). With ``skip_bad``, a recording that does not load is left
+    out and its one-line error appended to ``skipped``."""
+    recordings = find_recordings(path, fmt)
+    for name, rec in tqdm(recordings, desc="loading", unit="rec", disable=len(recordings) < 3, leave=False):
+        try:
+            log = get_loader(name).load_recording(rec)
+        except DataError as exc:
+            if not skip_bad:
+                raise
+            if skipped is not None:
+                skipped.append(str(exc))
+            continue
+        yield name, log
 
 
 _CONTROL = re.compile(r"[\x00-\x1f\x7f-\x9f]")
@@ -36,18 +52,19 @@ def printable(text: str) -> str:
 
 def inspect_cmd(args: argparse.Namespace) -> int:
     console = wide_console()
-    logs = _logs(args.path, args.fmt)
+    skipped: list[str] = []
+    logs = _logs(args.path, args.fmt, args.skip_bad, skipped)
     table = Table(title=f"diffplan data inspect {args.path}")
-    for col in ("source", "recording", "steps", "duration s", "rate Hz", "vehicles", "peds", "cyclists",
+    for col in ("source", "log", "steps", "duration s", "rate Hz", "vehicles", "peds", "cyclists",
                 "static", "ego", "lanes", "lit lanes", "scenarios"):
-        table.add_column(col, justify="right" if col not in ("source", "recording", "ego") else "left")
+        table.add_column(col, justify="right" if col not in ("source", "log", "ego") else "left")
     all_scenarios: list[Scenario] = []
-    for name, log in logs:
+    for _, log in logs:
         counts = Counter(int(t) for t in log.tracks.types)
         dt = float(log.timestamps[1] - log.timestamps[0]) if log.num_steps > 1 else float("nan")
         scenarios = extract_scenarios(log)
         all_scenarios += scenarios
-        table.add_row(name, printable(log.metadata.recording), str(log.num_steps),
+        table.add_row(printable(log.metadata.source), printable(log.id), str(log.num_steps),
                       f"{log.timestamps[-1] - log.timestamps[0]:.1f}", f"{1 / dt:.0f}",
                       *(str(counts.get(int(t), 0)) for t in AgentType),
                       printable(log.ego_id or "-"), str(len(log.map.lanes)), str(len(log.traffic_lights.lane_ids)),
@@ -60,15 +77,16 @@ def inspect_cmd(args: argparse.Namespace) -> int:
         types.add_row(t, str(n))
     types.add_row("[b]total[/b]", f"[b]{len(all_scenarios)}[/b]")
     console.print(types)
+    for why in skipped:
+        console.print(f"[yellow]skipped[/yellow] {printable(why)}")
     return 0
 
 
 def render_cmd(args: argparse.Namespace) -> int:
     from diffplan.viz.bev import render_scenario, save_figure
 
-    logs = _logs(args.path, args.fmt)
     target: Scenario | None = None
-    for _, log in logs:
+    for _, log in _logs(args.path, args.fmt, args.skip_bad):
         if args.scenario in (log.id, log.metadata.recording):
             target = log
             break
