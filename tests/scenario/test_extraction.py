@@ -147,3 +147,31 @@ def test_window_search_reads_each_window_not_the_whole_log() -> None:
     assert ego_windows(guarded, cfg) == ego_windows(log, cfg)
     assert len(ego_windows(log, cfg)) == 5 * ((1000 - cfg.window_steps) // cfg.stride_steps + 1)
     assert log.tracks.speed is log.tracks.speed  # computed once where it is needed whole
+
+
+def _on_ramp_map():  # type: ignore[no-untyped-def]
+    """Two lanes for 200 m, then the left one ends: an acceleration lane (L1_1 has no successor)."""
+    m = straight_lanes()
+    lanes = {k: v for k, v in m.lanes.items() if k not in ("L1_2", "L1_3")}
+    lanes["L1_1"] = replace(lanes["L1_1"], successors=())
+    for k in ("L0_2", "L0_3"):
+        lanes[k] = replace(lanes[k], left_neighbors=())
+    return replace(m, lanes=lanes)
+
+
+def test_merging_tag_on_an_ending_lane_and_on_a_merge_point() -> None:
+    y = np.interp(t, [0, 4.0, 7.0, 20], [3.5, 3.5, 0.0, 0.0])  # leaves the ending lane before x = 200
+    ramp = replace(log(tracks_from([(120 + 10 * t, y)])), map=_on_ramp_map())
+    scn = cut_window(ramp, "a0", 0)
+    assert scn is not None and "merging" in scenario_tags(scn) and scn.metadata.scenario_type == "merging"
+    # the same lane change on a road where both lanes go on is an ordinary lane change
+    plain = cut_window(log(tracks_from([(120 + 10 * t, y)])), "a0", 0)
+    assert plain is not None and "merging" not in scenario_tags(plain) and "changing_lane" in scenario_tags(plain)
+    # a zipper merge by topology: the right lane's next segment has two predecessors
+    m = straight_lanes()
+    lanes = dict(m.lanes)
+    lanes["L1_1"] = replace(lanes["L1_1"], successors=("L0_2",))
+    lanes["L0_2"] = replace(lanes["L0_2"], predecessors=("L0_1", "L1_1"))
+    zipper = replace(log(tracks_from([(120 + 10 * t, np.zeros(T))])), map=replace(m, lanes=lanes))
+    through = cut_window(zipper, "a0", 0)
+    assert through is not None and "merging" in scenario_tags(through)

@@ -24,6 +24,7 @@ from diffplan.scenario.mapmatch import match_path, route_from_path
 SCENARIO_TYPES = (
     "stationary_at_red_light",
     "starting_from_standstill",
+    "merging",
     "changing_lane",
     "left_turn",
     "right_turn",
@@ -176,6 +177,8 @@ def scenario_tags(scn: Scenario, horizon_steps: int = 80) -> set[str]:
         tags.add("stationary_at_red_light")
     if speed[0] < 0.5 and float(speed[:51].max()) > 3.0:
         tags.add("starting_from_standstill")
+    if _merges(scn, lanes):
+        tags.add("merging")
     if _changes_lane(scn, lanes):
         tags.add("changing_lane")
     turn = _intersection_turn(scn, lanes, heading)
@@ -203,6 +206,27 @@ def _changes_lane(scn: Scenario, lanes: list[str | None]) -> bool:
     for a, b in itertools.pairwise(seq):
         lane = scn.map.lanes[a]
         if b in lane.left_neighbors or b in lane.right_neighbors:
+            return True
+    return False
+
+
+def _merges(scn: Scenario, lanes: list[str | None]) -> bool:
+    """The ego drives through a merge of two carriageway lanes in the horizon: it enters a lane
+    with two or more predecessors none of which is an intersection lane (a ramp joining the main
+    road, a lane drop), or changes out of a lane that ends (an acceleration lane). Junction exits
+    also have several predecessors, but those are intersection lanes, so turns do not count."""
+    seq = [lid for i, lid in enumerate(lanes) if lid is not None and (i == 0 or lid != lanes[i - 1])]
+    lane_map = scn.map
+    preds: dict[str, list[str]] = {}
+    for lane in lane_map.lanes.values():
+        for succ in lane.successors:
+            preds.setdefault(succ, []).append(lane.id)
+    for a, b in itertools.pairwise(seq):
+        into = preds.get(b, [])
+        if a in into and len(into) >= 2 and not any(lane_map.lanes[p].is_intersection for p in into):
+            return True
+        la = lane_map.lanes[a]
+        if not la.successors and (b in la.left_neighbors or b in la.right_neighbors):
             return True
     return False
 
