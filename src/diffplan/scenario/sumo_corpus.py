@@ -72,7 +72,8 @@ class Benchmark:
         return make_jobs(self.networks, self.seeds, self.minutes, self.warmup_s)
 
 
-_SHIPPED = tuple(sumo_gen.NETWORKS)
+#: spelt out rather than taken from sumo_gen.NETWORKS: a network registered later must not change a benchmark
+_SHIPPED = ("ingolstadt", "braunschweig", "cross", "square")
 TEST = Benchmark(
     "test", "held-out SUMO test set: unseen traffic on the shipped networks, unseen generated maps",
     networks=(*_SHIPPED, "grid-1001", "spider-1002", "random-1000", "random-1003"),
@@ -121,7 +122,7 @@ def parse_networks(tokens: Iterable[str]) -> tuple[str, ...]:
     for token in tokens:
         for part in str(token).split(","):
             part = part.strip()
-            expanded = [*_SHIPPED, *(f"{f}-0" for f in FAMILIES)] if part == "all" else [part]
+            expanded = [*sumo_gen.NETWORKS, *(f"{f}-0" for f in FAMILIES)] if part == "all" else [part]
             names += [n for n in map(sumo_gen.canonical_network, expanded) if n not in names]
     if not names:
         raise DataError("-", "--network", list(tokens), "no network given")

@@ -10,6 +10,9 @@ always stands for the same network:
   ``numpy.random.default_rng(k)``;
 - netgenerate itself gets ``--seed k`` (it shapes the random networks).
 
+The options are a pure function of the name; the network they build is fixed for a SUMO version,
+and each recording keeps the netgenerate command, its version and the built file.
+
 Every junction of three or more roads is signalised (``--tls.guess`` with a threshold that catches
 them all; dead ends and bends stay unsignalised), with netgenerate's static programs; grids also
 get sidewalks and signalised crossings, so they carry pedestrians. A bare family name means
