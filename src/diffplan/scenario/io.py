@@ -14,6 +14,7 @@ import math
 import os
 import tempfile
 import zipfile
+import zlib
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, cast
@@ -187,7 +188,7 @@ def load_scenario(path: str | Path) -> Scenario:
         data = _read_archive(path)
     except DataError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, EOFError, OSError, ValueError, NotImplementedError,
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError,
             RuntimeError) as exc:
         raise DataError(path, "file", path.name, f"not a readable scenario archive ({exc})") from None
     except MemoryError:

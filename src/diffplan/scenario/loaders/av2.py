@@ -56,6 +56,8 @@ _KINDS = {**dict.fromkeys(("timestep", "num_timestamps"), "iu"),
 #: longest recording either AV2 loader accepts, in 0.1 s steps (10 min; AV2 forecasting scenarios
 #: are 11 s, sensor logs ~15 s). Sizes come from the file, so they are bounded before allocating.
 MAX_STEPS = 6000
+#: most rows of one parquet or feather table (AV2 files hold ~1e4)
+MAX_ROWS = 2_000_000
 #: most (track, step) cells of the dense track arrays (~40 MB per array; real scenarios hold < 1e5)
 MAX_CELLS = 5_000_000
 
@@ -74,6 +76,11 @@ def read_columns(path: Path, table: pa.Table, columns: Sequence[str],
                  kinds: Mapping[str, str] | None = None) -> dict[str, NDArray[np.generic]]:
     """Named columns of a pyarrow table as numpy arrays; a missing or null-holding column, or one whose
     numpy dtype kind is not in ``kinds[name]`` (e.g. "iu" integers, "iuf" numbers), is a DataError."""
+    if table.num_rows > MAX_ROWS:
+        raise DataError(path, "rows", table.num_rows, f"more than the {MAX_ROWS} rows a recording may hold")
+    # a corrupted file can hold offsets that make each string span the whole buffer (gigabytes once
+    # converted): check every buffer against its offsets first (raises ArrowInvalid)
+    table.select([c for c in columns if c in table.column_names]).validate(full=True)
     out: dict[str, NDArray[np.generic]] = {}
     for name in columns:
         if name not in table.column_names:
@@ -224,5 +231,5 @@ def load_recording(path: Path) -> Scenario:
         raise DataError(path, "scenario", sid, str(e)) from None
 
 
-__all__ = ["COLUMNS", "DEFAULT_SIZES", "EGO_ID", "MAP_GLOB", "MAX_CELLS", "MAX_STEPS", "TYPES", "check_grid_size",
-           "find_recordings", "load_recording", "one_line", "read_columns"]
+__all__ = ["COLUMNS", "DEFAULT_SIZES", "EGO_ID", "MAP_GLOB", "MAX_CELLS", "MAX_ROWS", "MAX_STEPS", "TYPES",
+           "check_grid_size", "find_recordings", "load_recording", "one_line", "read_columns"]
