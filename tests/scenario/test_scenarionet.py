@@ -304,6 +304,13 @@ def test_malformed_state_and_map(tmp_path: Path) -> None:
     scene = _scene()
     scene["map_features"]["mid"]["polyline"] = np.zeros((4, 3))
     assert _error(tmp_path, scene).field == "map_features[mid].polyline"
+    scene = _scene()  # a 2-point lane 2,000 km long: 1 m resampling would need 2e6 points
+    scene["map_features"]["far"]["polyline"] = np.array([[0.0, 7.0], [2e6, 7.0]])
+    err = _error(tmp_path, scene)
+    assert err.field == "map_features[far].polyline" and err.path.endswith("sd_test.pkl") and "points" in err.reason
+    scene = _scene()
+    scene["map_features"]["far"]["polyline"] = np.array([[0.0, 7.0], [1e30, 7.0]])
+    assert _error(tmp_path, scene).field == "map_features[far].polyline"
     scene = _scene()
     scene["metadata"]["dataset"] = "kitti"
     err = _error(tmp_path, scene)

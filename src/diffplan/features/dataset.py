@@ -425,7 +425,11 @@ class CachedDataset(Dataset[PlanningFeatures]):
         if cfg is not None and data["options"].get("features") != json.loads(json.dumps(asdict(cfg))):
             raise DataError(self.root / MANIFEST, "options.features", data["options"].get("features"),
                             f"the cache was built with another feature config (stale); {REBUILD}")
-        self.cfg = FeatureConfig(**data["options"]["features"])
+        try:
+            self.cfg = FeatureConfig(**data["options"]["features"])
+        except (TypeError, DataError) as exc:  # unknown keys, or values FeatureConfig refuses
+            raise DataError(self.root / MANIFEST, "options.features", data["options"].get("features"),
+                            f"not a valid feature config ({exc}); {REBUILD}") from None
         _verify(self.root, data, split)
         self.manifest = _manifest(self.root, data)
         self._chunk_info: list[dict[str, Any]] = list(data["chunks"])

@@ -97,9 +97,17 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from diffplan.errors import DataError
-from diffplan.geometry import dedupe_polyline, polyline_headings, project_to_polyline, resample_by_spacing, wrap_angle
+from diffplan.geometry import (
+    PolylineSizeError,
+    dedupe_polyline,
+    polyline_headings,
+    project_to_polyline,
+    resample_by_spacing,
+    wrap_angle,
+)
 from diffplan.scenario.datatypes import (
     DT,
+    MAX_COORDINATE,
     AgentTracks,
     AgentType,
     DataValidationError,
@@ -592,6 +600,9 @@ def _lane(path: Path, lookup: _Features, fid: str, feat: Mapping[str, Any], ftyp
     centre = xy[keep]
     if len(centre) < 2 or not np.isfinite(centre).all():
         raise DataError(path, f"{field}.polyline", arr.shape, "needs at least 2 distinct finite points")
+    if float(np.abs(centre).max()) > MAX_COORDINATE:
+        raise DataError(path, f"{field}.polyline", float(np.abs(centre).max()),
+                        f"a coordinate beyond {MAX_COORDINATE:g} m")
     kind = LANE_KINDS.get(ftype, LaneKind.VEHICLE)
     speed = _speed_limit(path, feat, field) if profile.speed_limits else float("nan")
     poly = feat.get("polygon")
@@ -609,7 +620,10 @@ def _lane(path: Path, lookup: _Features, fid: str, feat: Mapping[str, Any], ftyp
     if stored:
         junction = bool(feat.get("interpolating", False))
     refs = {k: _ref_ids(path, feat.get(k), f"{field}.{k}") for k in TOPOLOGY_KEYS} if stored else None
-    return _RawLane(fid, centre, left, right, kind, junction, speed, refs)
+    try:
+        return _RawLane(fid, centre, left, right, kind, junction, speed, refs)
+    except PolylineSizeError as exc:  # e.g. a 2-point lane 1e9 m long: too many 1 m samples
+        raise DataError(path, f"{field}.polyline", exc.value, exc.reason) from None
 
 
 # ---------------------------------------------------------------- traffic lights
