@@ -13,11 +13,12 @@ demo's embedded default (``commands/demo.py``: cross and ingolstadt, seeds 0 and
 :data:`TRAIN` benchmark lie below the line, :data:`TEST` above it, and the tests check all three.
 
 :data:`TEST` holds held-out traffic on every shipped network and held-out maps of each generated
-family (1 and 2 lanes, 50 and 60 km/h): 8 networks x 2 seeds x 1 minute. Measured with SUMO 1.28:
-it generates in about 30 s on 2 cores and extraction cuts it into 4845 closed-loop scenarios
-(1041 distinct ego tracks; 305 to 1344 per network; every type at least 89 times), so that not
-only the overall score but each per-type and per-network score rests on well over 200 scenarios;
-``evaluate --max-scenarios 450`` (round robin over types) takes 50 of every type. One minute per
+family (1 and 2 lanes, 50 and 60 km/h): 8 networks x 2 seeds x 1 minute. Measured with SUMO 1.28
+on 2 shared cores: it generates in 17-30 s, and extraction cuts it into 4845 closed-loop scenarios
+(1041 distinct ego tracks), 305 to 1344 per network, so the overall and every per-network score
+rest on well over 200 scenarios; every type has at least 89 but ``merging`` (2: these urban
+networks have no ramps or lane drops), and ``evaluate --max-scenarios 500`` (round robin over
+types) takes about 55 of each of the others. One minute per
 recording, not less: a vehicle waiting at a red light needs the 17 s window to fit in its track,
 and half-minute logs lose most ``stationary_at_red_light`` and ``starting_from_standstill`` cases.
 """
