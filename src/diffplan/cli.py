@@ -63,6 +63,8 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", choices=("lqr", "perfect"), default="lqr")
     p.add_argument("--types", nargs="+", help="only these scenario types")
     p.add_argument("--max-scenarios", type=int, default=0)
+    p.add_argument("--max-per-source", type=int, default=0,
+                   help="at most N scenarios of each source (spread over scenario types)")
     p.add_argument("--animate", type=int, default=3, help="write rollout GIFs of the N worst scenarios")
     p.add_argument("--animate-ids", nargs="+", help="also animate these scenario ids")
     p.add_argument("--format", dest="fmt")

@@ -63,6 +63,7 @@ def test_summary_has_the_documented_keys() -> None:
     assert lo == hi == s["score"]  # one scenario: no spread to resample
     two = summary(evaluate(scenarios(), PlannerSpec("log-replay"), SimConfig(), progress=False), "lr", "nonreactive",
                   ["x"])
+    assert two["failures_per_source"]["synthetic"]["no_ego_at_fault_collisions"] == 1  # the log hits the car
     scores = [100 * r["score"] for r in two["per_scenario"]]
     assert min(scores) <= two["score_ci95"][0] <= two["score"] <= two["score_ci95"][1] <= max(scores)
     row = s["per_scenario"][0]
@@ -117,3 +118,14 @@ def test_skip_bad_recordings_when_asked(tmp_path: Path) -> None:
     skipped: list[str] = []
     load_scenarios([tmp_path], progress=False, skipped=skipped)
     assert len(skipped) == 1 and "bad" in skipped[0] and "\n" not in skipped[0]
+
+
+def test_per_source_limit_spreads_over_sources_and_types() -> None:
+    from diffplan.evaluation.scenarios import per_source
+
+    base = scenarios()
+    many = [replace(base[i % 2], id=f"{src}-{i}", metadata=replace(base[i % 2].metadata, source=src))
+            for src in ("a", "b") for i in range(5)]
+    picked = per_source(many, 3)
+    assert [s.metadata.source for s in picked] == ["a"] * 3 + ["b"] * 3
+    assert {s.metadata.scenario_type for s in picked[:3]} == {"nominal", "following_lane_with_lead"}

@@ -9,7 +9,7 @@ from diffplan.errors import DiffplanError
 from diffplan.evaluation.planners import PlannerSpec, parse_options
 from diffplan.evaluation.report import print_tables, summary, wide_console, write_summary
 from diffplan.evaluation.runner import evaluate, evaluate_scenario
-from diffplan.evaluation.scenarios import load_scenarios
+from diffplan.evaluation.scenarios import load_scenarios, per_source
 from diffplan.evaluation.split import hard_split, read_split, write_split
 from diffplan.sim.simulator import SimConfig
 
@@ -23,6 +23,8 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
         console.print(f"skipped {why}", markup=False, highlight=False)
     if args.types:
         scenarios = [s for s in scenarios if s.metadata.scenario_type in set(args.types)]
+    if args.max_per_source:
+        scenarios = per_source(scenarios, args.max_per_source)
     if args.max_scenarios:
         scenarios = scenarios[: args.max_scenarios]
     if not scenarios:

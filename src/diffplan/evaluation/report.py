@@ -91,6 +91,7 @@ def summary(results: Sequence[ScenarioResult], planner: str, mode: str, data: Se
                      for t, d in per_type(results).items()},
         "per_source": {s: {k: clean(v) if not isinstance(v, list) else [clean(x) for x in v] for k, v in d.items()}
                        for s, d in per_source(results).items()},
+        "failures_per_source": metric_failures(results),
         "planner_step_ms_p50": clean(float(np.median(ms))) if ms else None,
         "machine": f"{platform.machine()} {platform.processor() or ''} python {platform.python_version()}".strip(),
         "per_scenario": [{"id": r.scenario_id, "type": r.scenario_type, "source": r.source, "score": r.score,
@@ -112,6 +113,33 @@ def wide_console() -> Console:
     """A console that does not squeeze the metric columns when output is not a terminal."""
     c = Console()
     return c if c.is_terminal else Console(width=150)
+
+
+def metric_failures(results: Sequence[ScenarioResult]) -> dict[str, dict[str, int]]:
+    """source -> metric -> scenarios where that metric scored below 1 (planner failures as
+    "planner", unscorable scenarios as "scenario"/"metrics")."""
+    out: dict[str, dict[str, int]] = {}
+    for r in results:
+        counts = out.setdefault(r.source or "-", {})
+        for m in r.reasons:
+            counts[m] = counts.get(m, 0) + 1
+    return {k: out[k] for k in sorted(out)}
+
+
+def _print_failures(results: Sequence[ScenarioResult], console: Console) -> None:
+    fails = metric_failures(results)
+    metrics = [m for m in (*CLS_METRICS, "planner", "scenario", "metrics") if any(m in f for f in fails.values())]
+    if not metrics:
+        return
+    table = Table(title="scenarios where a metric scored below 1, per source")
+    table.add_column("source")
+    table.add_column("n", justify="right")
+    for m in metrics:
+        table.add_column(SHORT.get(m, m), justify="right")
+    sizes = {src: sum(r.source == src or (not r.source and src == "-") for r in results) for src in fails}
+    for src, counts in fails.items():
+        table.add_row(src, str(sizes[src]), *(str(counts.get(m, 0)) for m in metrics))
+    console.print(table)
 
 
 def print_tables(results: Sequence[ScenarioResult], title: str, console: Console | None = None) -> None:
@@ -141,6 +169,7 @@ def print_tables(results: Sequence[ScenarioResult], title: str, console: Console
             lo, hi = d["score_ci95"]
             by_src.add_row(name, str(d["num_scenarios"]), f"{d['score']:.2f}", f"{lo:.1f}-{hi:.1f}")
         console.print(by_src)
+    _print_failures(results, console)
     failed = [r for r in results if r.score < 1e-9]
     if failed:
         worst = Table(title=f"scenarios scoring 0 ({len(failed)})")

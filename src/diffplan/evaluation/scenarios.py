@@ -41,6 +41,14 @@ def load_scenarios(paths: Sequence[Path], fmt: str | None = None, cfg: Extractio
     return out
 
 
+def per_source(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
+    """Up to ``limit`` scenarios of each source, each source's spread over types (``round_robin``)."""
+    by_source: dict[str, list[Scenario]] = {}
+    for s in scenarios:
+        by_source.setdefault(s.metadata.source, []).append(s)
+    return [s for src in sorted(by_source) for s in round_robin(by_source[src], limit)]
+
+
 def round_robin(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
     """Up to ``limit`` scenarios spread over types: one of each type in turn, ids in order."""
     by_type: dict[str, list[Scenario]] = {}
