@@ -94,6 +94,8 @@ def test_generated_networks_load_with_signalised_junctions(family: str, family_l
 def test_grids_carry_pedestrians(family_logs: dict[str, Path]) -> None:
     info = json.loads((family_logs["grid"] / "generation.json").read_text())
     assert info["pedestrians"] > 0 and _load(family_logs["grid"]).map.crosswalks
+    fast = generated_network("grid-2")  # 60 km/h: netgenerate guesses no sidewalks, so no one walks
+    assert fast.pedestrians_per_hour == 0 and "no sidewalks" in fast.description
 
 
 def test_generated_light_states_follow_netgenerate_programs(family_logs: dict[str, Path]) -> None:

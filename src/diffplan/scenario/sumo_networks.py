@@ -14,9 +14,9 @@ The options are a pure function of the name; the network they build is fixed for
 and each recording keeps the netgenerate command, its version and the built file.
 
 Every junction of three or more roads is signalised (``--tls.guess`` with a threshold that catches
-them all; dead ends and bends stay unsignalised), with netgenerate's static programs; grids also
-get sidewalks and signalised crossings, so they carry pedestrians. A bare family name means
-layout 0 (``grid`` is ``grid-0``).
+them all; dead ends and bends stay unsignalised), with netgenerate's static programs; 50 km/h
+grids also get sidewalks and signalised crossings, so they carry pedestrians (netgenerate guesses
+no sidewalks along faster roads). A bare family name means layout 0 (``grid`` is ``grid-0``).
 """
 
 from __future__ import annotations
@@ -88,8 +88,11 @@ def generated_network(name: str) -> GeneratedNetwork:
         opts: tuple[str, ...] = (
             "--grid", "--grid.x-number", str(nx), "--grid.y-number", str(ny), "--grid.length", str(block),
             "--grid.attach-length", "100", "--sidewalks.guess", "--crossings.guess")
-        desc = f"generated: {nx}x{ny} signalised grid, {block} m blocks, sidewalks and crossings, {road}"
-        demand, peds = 300.0 * (nx + ny) * lanes, 400.0
+        # netgenerate guesses sidewalks only on roads of at most 13.89 m/s (--sidewalks.guess.max-speed)
+        walkable = speed <= 13.89
+        desc = (f"generated: {nx}x{ny} signalised grid, {block} m blocks, "
+                f"{'sidewalks and crossings' if walkable else 'no sidewalks'}, {road}")
+        demand, peds = 300.0 * (nx + ny) * lanes, 400.0 if walkable else 0.0
     elif family == "spider":
         arms, circles, radius = int(rng.integers(4, 7)), int(rng.integers(2, 4)), int(rng.choice((100, 125, 150)))
         opts = ("--spider", "--spider.arm-number", str(arms), "--spider.circle-number", str(circles),
