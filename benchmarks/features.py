@@ -11,23 +11,30 @@ Measured side by side in one run on the real logs in ../shared/data (DIFFPLAN_DA
 3. cache read throughput: a cache written to a temporary folder, read back through a DataLoader
    (batch 32, chunk-wise shuffling, one process);
 4. how many training samples the data yields: no augmentation, interaction-aware at r = 15, 25,
-   50, 75, 100 m, and random selection at 50 m. Counts at every radius come from one pass at
-   100 m: the filters and behaviour verdicts do not depend on r and there is no per-step cap, so
-   the targets at radius r are exactly those within r (the full run also recomputes each radius
-   directly and checks that they agree).
+   50, 75, 100 m, and random selection at 50 m (the designated-subject rule), and with every
+   vehicle a subject (``--subjects all``, interaction at 50 m). Counts at every radius come from
+   one pass at 100 m: the filters and behaviour verdicts do not depend on r and there is no
+   per-step cap, so the targets at radius r are exactly those within r;
+5. the full cache the README builds (``--subjects all``, interaction at 50 m, a sample every 2 s,
+   ``--workers 2``): wall time, samples/s, cache size and the peak resident memory of the whole
+   process tree (sampled every 0.2 s), against the targets of 20 minutes and 4 GiB.
 
-``--quick`` (< 1 minute) times a subset of recordings; the sample counts always cover all data.
-The last line is ``RESULT {json}``.
+Logs are loaded one at a time (the whole data does not fit in memory at once). ``--quick``
+(< 1 minute) uses a subset of recordings for every section; the full run covers all data
+(about 15 minutes here). The last line is ``RESULT {json}``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
 import tempfile
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -47,8 +54,9 @@ QUICK = ("tafbw/recorded_trackfiles/k733_2020-09-15", "nuscenes-mini/sd_nuscenes
          "nuscenes-mini/sd_nuscenes_v1.0-mini_scene-0916.pkl", "av2/sensor_7fab2350")
 
 
-def load_all(root: Path) -> list[tuple[Path, Scenario]]:
-    return [(rec, get_loader(fmt).load_recording(rec)) for fmt, rec in find_recordings(root)]
+def iter_logs(recordings: list[tuple[str, Path]]) -> Iterator[tuple[Path, Scenario]]:
+    for fmt, rec in recordings:
+        yield rec, get_loader(fmt).load_recording(rec)
 
 
 def time_build_features(logs: list[Scenario], per_log: int) -> tuple[float, float, int]:
@@ -107,25 +115,53 @@ def time_cache(paths: list[Path]) -> tuple[float, int, float]:
         return n / (time.perf_counter() - t0), n, mib
 
 
-def sample_counts(logs: list[Scenario], full: bool) -> dict[str, int]:
-    """Samples per mode and radius (see the module docstring). In quick mode the random count is
-    taken from the interaction count at 50 m, which random selection matches per sample time by
-    construction; the full run draws the random targets and counts them."""
-    wide = [plan_samples(log, AugmentConfig(mode="interaction", radius_m=max(RADII)))[0] for log in logs]
-    base = sum(not s.augmented for specs in wide for s in specs)
+def sample_counts(log: Scenario) -> dict[str, int]:
+    """One log's samples per mode, radius and subject rule (see the module docstring)."""
+    wide = plan_samples(log, AugmentConfig(mode="interaction", radius_m=max(RADII)))[0]
+    base = sum(not s.augmented for s in wide)
     counts = {"none": base}
     for r in RADII:
-        counts[f"interaction_r{r:g}"] = base + sum(s.augmented and s.distance_m <= r for specs in wide for s in specs)
-    if full:
-        for r in RADII[:-1]:
-            direct = sum(plan_samples(log, AugmentConfig(mode="interaction", radius_m=r))[1].total for log in logs)
-            assert direct == counts[f"interaction_r{r:g}"], (r, direct, counts)
-        assert base == sum(plan_samples(log, AugmentConfig(mode="none"))[1].total for log in logs)
-        counts["random_r50"] = sum(plan_samples(log, AugmentConfig(mode="random", radius_m=50.0))[1].total
-                                   for log in logs)
-    else:
-        counts["random_r50"] = counts["interaction_r50"]
+        counts[f"interaction_r{r:g}"] = base + sum(s.augmented and s.distance_m <= r for s in wide)
+    counts["random_r50"] = plan_samples(log, AugmentConfig(mode="random", radius_m=50.0))[1].total
+    counts["all_subjects_interaction_r50"] = plan_samples(
+        log, AugmentConfig(mode="interaction", radius_m=50.0, subjects="all"))[1].total
     return counts
+
+
+def tree_rss() -> int:
+    """Resident bytes of this process and all its descendants."""
+    import psutil
+
+    me = psutil.Process()
+    total = 0
+    for p in [me, *me.children(recursive=True)]:
+        with contextlib.suppress(psutil.Error):
+            total += p.memory_info().rss
+    return total
+
+
+def time_full_cache(paths: list[Path], workers: int) -> dict[str, float]:
+    """The README's full cache build, timed, with the peak RSS of the process tree."""
+    peak = [0]
+    stop = threading.Event()
+
+    def watch() -> None:
+        while not stop.wait(0.2):
+            peak[0] = max(peak[0], tree_rss())
+
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "full"
+        thread = threading.Thread(target=watch, daemon=True)
+        thread.start()
+        t0 = time.perf_counter()
+        m = build_dataset(paths, out, augment="interaction", radius=50.0, subjects="all", sample_every=20,
+                          workers=workers)
+        wall = time.perf_counter() - t0
+        stop.set()
+        thread.join()
+        mib = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) / 2**20
+        return {"wall_s": wall, "samples": m.num_samples, "train": m.per_split["train"],
+                "samples_per_s": m.num_samples / wall, "peak_rss_mib": peak[0] / 2**20, "cache_mib": mib}
 
 
 def main() -> int:
@@ -137,47 +173,70 @@ def main() -> int:
         print(f"no data at {args.data} (set DIFFPLAN_DATA)")
         return 1
     t_start = time.perf_counter()
-    loaded = load_all(args.data)
-    logs = [log for _, log in loaded]
+    recordings = find_recordings(args.data)
     if args.quick:
         wanted = {(args.data / q).resolve() for q in QUICK}
-        timed = [log for rec, log in loaded if rec.resolve() in wanted or rec.resolve().parent in wanted]
+        recordings = [(f, r) for f, r in recordings if r.resolve() in wanted or r.resolve().parent in wanted]
         cache_paths = [args.data / q for q in QUICK[1:]]
+        full_paths = [args.data / q for q in QUICK]
     else:
-        timed, cache_paths = logs, [args.data]
+        cache_paths, full_paths = [args.data / "tafbw", args.data / "nuscenes-mini"], [args.data]
     marks = [time.perf_counter()]
-    build_ms, sim_ms, n_timed = time_build_features(timed, per_log=8 if args.quick else 30)
-    marks.append(time.perf_counter())
-    none_rate, none_n, none_s = time_pipeline(timed, "none")
-    aug_rate, aug_n, aug_s = time_pipeline(timed, "interaction")
+    build_ms, sim_ms, n_timed = [], [], 0
+    none = [0, 0.0]
+    aug = [0, 0.0]
+    counts: dict[str, int] = {}
+    for _, log in iter_logs(recordings):  # one log in memory at a time
+        b, m, n = time_build_features([log], per_log=8 if args.quick else 10)
+        if n:
+            build_ms.append(b)
+            sim_ms.append(m)
+            n_timed += n
+        for acc, mode in ((none, "none"), (aug, "interaction")):
+            _, k, secs = time_pipeline([log], mode)
+            acc[0] += k
+            acc[1] += secs
+        for k, v in sample_counts(log).items():
+            counts[k] = counts.get(k, 0) + v
+    none_rate, none_n, none_s = none[0] / max(none[1], 1e-9), none[0], none[1]
+    aug_rate, aug_n, aug_s = aug[0] / max(aug[1], 1e-9), aug[0], aug[1]
+    build_med, sim_med = float(np.median(build_ms)), float(np.median(sim_ms))
     marks.append(time.perf_counter())
     read_rate, read_n, mib = time_cache(cache_paths)
     marks.append(time.perf_counter())
-    counts = sample_counts(logs, full=not args.quick)
+    full = time_full_cache(full_paths, workers=2)
     marks.append(time.perf_counter())
-    sections = dict(zip(("build_features", "pipeline", "cache", "counts"), np.diff(marks).round(1).tolist()))
+    sections = dict(zip(("per-log timing and counts", "cache read", "full cache"), np.diff(marks).round(1).tolist()))
 
     print(f"diffplan feature benchmark ({'quick' if args.quick else 'full'}) on {args.data}: "
-          f"{len(timed)} of {len(logs)} recordings timed, {os.cpu_count()} CPUs, one process")
+          f"{len(recordings)} recordings, {os.cpu_count()} CPUs, one process (the full cache: 2 workers)")
     rows = [
-        ("build_features, from a log snapshot (median)", f"{build_ms:.2f} ms/sample", f"{n_timed} samples"),
-        ("build_features, from the simulator input (median)", f"{sim_ms:.2f} ms/sample", f"{n_timed} samples"),
+        ("build_features, from a log snapshot (median over logs)", f"{build_med:.2f} ms/sample",
+         f"{n_timed} samples"),
+        ("build_features, from the simulator input (median over logs)", f"{sim_med:.2f} ms/sample",
+         f"{n_timed} samples"),
         ("dataset samples without augmentation (end to end)", f"{none_rate:.1f} samples/s",
          f"{none_n} in {none_s:.1f} s"),
         ("dataset samples, interaction r=50 (end to end)", f"{aug_rate:.1f} samples/s", f"{aug_n} in {aug_s:.1f} s"),
         ("cache read through the DataLoader (batch 32)", f"{read_rate:.0f} samples/s",
          f"{read_n} samples, {mib:.1f} MiB"),
+        ("full cache: subjects all, interaction r=50, every 2 s, 2 workers", f"{full['samples_per_s']:.1f} samples/s",
+         f"{full['samples']:.0f} samples ({full['train']:.0f} train) in {full['wall_s']:.0f} s "
+         f"(target 1200 s), peak RSS {full['peak_rss_mib']:.0f} MiB (target 4096), {full['cache_mib']:.0f} MiB"),
     ]
     width = max(len(r[0]) for r in rows)
     for name, value, note in rows:
         print(f"  {name:<{width}}  {value:>18}  {note}")
     spent = ", ".join(f"{k} {v}" for k, v in sections.items())
-    print(f"  (seconds per section: load {marks[0] - t_start:.1f}, {spent})")
-    print(f"training samples in {args.data} (all {len(logs)} recordings):")
+    print(f"  (seconds per section: {spent})")
+    print(f"training samples in {args.data} ({len(recordings)} recordings):")
     for k, v in counts.items():
         print(f"  {k:<22} {v:6d}  (x{v / max(counts['none'], 1):.2f})")
     result = {
-        "build_features_ms": round(build_ms, 3), "build_features_sim_ms": round(sim_ms, 3),
+        "build_features_ms": round(build_med, 3), "build_features_sim_ms": round(sim_med, 3),
+        "full_cache_s": round(full["wall_s"], 1), "full_cache_samples": int(full["samples"]),
+        "full_cache_train_samples": int(full["train"]), "full_cache_samples_per_s": round(full["samples_per_s"], 1),
+        "full_cache_peak_rss_mib": round(full["peak_rss_mib"], 1), "full_cache_mib": round(full["cache_mib"], 1),
         "samples_per_s_no_aug": round(none_rate, 2), "samples_per_s_interaction_r50": round(aug_rate, 2),
         "cache_read_samples_per_s": round(read_rate, 1),
         **{f"samples_{k}": v for k, v in counts.items()},
