@@ -167,6 +167,11 @@ def test_merging_tag_on_an_ending_lane_and_on_a_merge_point() -> None:
     # the same lane change on a road where both lanes go on is an ordinary lane change
     plain = cut_window(log(tracks_from([(120 + 10 * t, y)])), "a0", 0)
     assert plain is not None and "merging" not in scenario_tags(plain) and "changing_lane" in scenario_tags(plain)
+    # every lane ends at the map's edge (highD's road section): a lane change there is no merge
+    edge = replace(log(tracks_from([(120 + 10 * t, y)])), map=straight_lanes(segments=1))
+    edge_scn = cut_window(edge, "a0", 0)
+    assert edge_scn is not None and "merging" not in scenario_tags(edge_scn)
+    assert "changing_lane" in scenario_tags(edge_scn)
     # a zipper merge by topology: the right lane's next segment has two predecessors
     m = straight_lanes()
     lanes = dict(m.lanes)

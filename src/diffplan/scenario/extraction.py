@@ -213,7 +213,8 @@ def _changes_lane(scn: Scenario, lanes: list[str | None]) -> bool:
 def _merges(scn: Scenario, lanes: list[str | None]) -> bool:
     """The ego drives through a merge of two carriageway lanes in the horizon: it enters a lane
     with two or more predecessors none of which is an intersection lane (a ramp joining the main
-    road, a lane drop), or changes out of a lane that ends (an acceleration lane). Junction exits
+    road, a lane drop), or changes out of a lane that ends while the lane it moves to goes on (an
+    acceleration lane; ``_ends_before``). Junction exits
     also have several predecessors, but those are intersection lanes, so turns do not count."""
     seq = [lid for i, lid in enumerate(lanes) if lid is not None and (i == 0 or lid != lanes[i - 1])]
     lane_map = scn.map
@@ -226,9 +227,22 @@ def _merges(scn: Scenario, lanes: list[str | None]) -> bool:
         if a in into and len(into) >= 2 and not any(lane_map.lanes[p].is_intersection for p in into):
             return True
         la = lane_map.lanes[a]
-        if not la.successors and (b in la.left_neighbors or b in la.right_neighbors):
+        if not la.successors and (b in la.left_neighbors or b in la.right_neighbors) and _ends_before(scn, a, b):
             return True
     return False
+
+
+def _ends_before(scn: Scenario, a: str, b: str, margin_m: float = 5.0) -> bool:
+    """Lane ``a`` ends while its neighbour ``b`` goes on: ``b`` has a successor, or ``a``'s end
+    projects more than ``margin_m`` before ``b``'s end. Where every lane stops at the map's edge
+    (highD's road section) a lane change is no merge."""
+    from diffplan.geometry import project_to_polyline
+
+    lb = scn.map.lanes[b]
+    if lb.successors:
+        return True
+    s_end, _, _ = project_to_polyline(scn.map.lanes[a].centerline[-1:], lb.centerline)
+    return float(s_end[0]) < lb.length - margin_m
 
 
 def _intersection_turn(scn: Scenario, lanes: list[str | None], heading: NDArray[np.float64]) -> str | None:
