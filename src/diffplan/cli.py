@@ -56,8 +56,9 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset roots, recordings or files")
     p.add_argument("--mode", choices=("nonreactive", "reactive"), default="nonreactive")
     p.add_argument("--split", type=Path, help="a split file (e.g. from `diffplan split hard`)")
-    p.add_argument("--workers", type=int, default=1, help="> 1 runs scenarios in parallel on a local Ray")
-    p.add_argument("--ray-address", default=None, help="join an existing Ray cluster instead")
+    p.add_argument("--workers", type=int, default=1, help="> 1 runs scenarios in that many local processes")
+    p.add_argument("--ray-address", default=None,
+                   help="run the scenarios on this existing Ray cluster instead (opens Ray's network listeners)")
     p.add_argument("--checkpoint", default=None, help="run directory or checkpoint of a learned planner")
     p.add_argument("--option", action="append", help="planner option KEY=VALUE (repeatable)")
     p.add_argument("--controller", choices=("lqr", "perfect"), default="lqr")
@@ -178,7 +179,7 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=8, help="training epochs of the tiny planner")
     p.add_argument("--max-scenarios", type=int, default=6, help="closed-loop scenarios per planner and mode")
     p.add_argument("--workers", type=int, default=2,
-                   help="processes for SUMO and the feature cache; > 1 also evaluates on a local Ray")
+                   help="processes for SUMO, the feature cache and the closed-loop evaluation")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func="diffplan.commands.demo:demo_cmd")
 
@@ -186,13 +187,15 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
 def _experiment_parser(sub: argparse._SubParsersAction) -> None:
     from diffplan.experiments.cells import TABLES
 
-    p = sub.add_parser("experiment", help="the paper's tables on the real-data benchmark (resumable, seeds, Ray)")
+    p = sub.add_parser("experiment", help="the paper's tables on the real-data benchmark (resumable, seeds, parallel)")
     p.add_argument("table", choices=tuple(TABLES), help="which table of the paper")
     p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset roots, recordings or files")
     p.add_argument("-o", "--output", type=Path, required=True, help="experiment folder (shared by all tables)")
     p.add_argument("--seeds", type=int, default=None, help="seeds per trained row (default 3; 1 with --quick)")
-    p.add_argument("--workers", type=int, default=1, help="> 1 runs trainings and evaluations on a local Ray")
-    p.add_argument("--ray-address", default=None, help="join an existing Ray cluster instead")
+    p.add_argument("--workers", type=int, default=1,
+                   help="> 1 runs trainings and evaluations in that many local processes")
+    p.add_argument("--ray-address", default=None,
+                   help="run them on this existing Ray cluster instead (opens Ray's network listeners)")
     p.add_argument("--max-scenarios", type=int, default=None,
                    help="limit the test split (round-robin over scenario types; default: all, 2 with --quick)")
     p.add_argument("--quick", action="store_true", help="a tiny smoke configuration: 1 epoch, 2 scenarios of 6 s")

@@ -1,4 +1,4 @@
-"""The evaluator end to end on hand-built scenarios: scores, failures, summary, splits, Ray."""
+"""The evaluator end to end on hand-built scenarios: scores, failures, summary, splits, worker processes."""
 
 from __future__ import annotations
 
@@ -10,12 +10,13 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import psutil
 import pytest
 
 from diffplan.errors import DataError
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.report import summary
-from diffplan.evaluation.runner import ScenarioResult, evaluate, evaluate_grid
+from diffplan.evaluation.runner import ScenarioResult, evaluate, evaluate_grid, parallel_map
 from diffplan.evaluation.split import hard_split, read_split, write_split
 from diffplan.sim.simulator import SimConfig
 from tests.scenes import road_scenario
@@ -83,18 +84,40 @@ def test_hard_split_keeps_the_lowest_per_type_and_round_trips(tmp_path: Path) ->
         read_split(tmp_path / "bad.json")
 
 
+def _pool_workers() -> list[psutil.Process]:
+    """Processes forked by multiprocessing's forkserver (which, like its resource tracker, is a
+    child of this process that lives as long as it does)."""
+    me = os.getpid()
+    return [p for p in psutil.Process().children(recursive=True) if p.ppid() != me]
+
+
 @pytest.mark.slow
-def test_ray_results_equal_serial_results_and_leave_nothing_behind() -> None:
+def test_worker_processes_give_the_serial_results_and_leave_nothing_behind() -> None:
     scns = scenarios()
     serial = evaluate(scns, PlannerSpec("idm"), SimConfig(), progress=False)
     home_ray = Path.home() / ".ray"
     had_home_ray = home_ray.exists()
-    parallel = evaluate(scns, PlannerSpec("idm"), SimConfig(), workers=2, progress=False)
+    workers_seen: list[int] = []
+    parallel = evaluate(scns, PlannerSpec("idm"), SimConfig(), workers=2, progress=False,
+                        on_result=lambda _: workers_seen.append(len(_pool_workers())))
+    assert [r.scenario_id for r in parallel] == [s.id for s in scns]
     assert [r.score for r in serial] == [r.score for r in parallel]
     assert [r.metrics for r in serial] == [r.metrics for r in parallel]
-    assert home_ray.exists() == had_home_ray
-    left = subprocess.run(["pgrep", "-f", "raylet|gcs_server"], capture_output=True, text=True).stdout.split()
-    assert [p for p in left if int(p) != os.getpid()] == []
+    assert workers_seen[0] == 2  # the scenarios really ran in two worker processes
+    assert _pool_workers() == []
+    assert home_ray.exists() == had_home_ray  # no Ray was started
+
+
+def _torch_threads(_: int) -> int:
+    import torch
+
+    return int(torch.get_num_threads())
+
+
+def test_worker_processes_run_one_thread_each_and_raise_a_failed_task() -> None:
+    assert sorted(parallel_map(_torch_threads, [(0,), (1,)], workers=2)) == [(0, 1), (1, 1)]
+    with pytest.raises(ValueError, match="'not a number'"):
+        list(parallel_map(int, [("1",), ("not a number",), ("3",)], workers=2))
 
 
 def test_cli_reports_bad_input_in_one_line(tmp_path: Path) -> None:

@@ -1,6 +1,6 @@
 """End to end on generated SUMO traffic: a tiny ``baselines`` run (rule-based rows, the IL planner
 and M3 with its LLM stage), then resume: finished cells are skipped, a corrupted result is
-recomputed, and a recomputation on Ray gives the same per-scenario results."""
+recomputed, and a recomputation in worker processes gives the same per-scenario results."""
 
 from __future__ import annotations
 
@@ -61,18 +61,19 @@ def test_baselines_end_to_end_and_resume(sumo: Path, tmp_path: Path) -> None:
     assert again.computed == 0 and again.reused == 10
     assert [o.summary for o in again.outcomes] == [o.summary for o in first.outcomes]
 
-    idm = next(o for o in first.outcomes if o.cell.variant == "IDM" and o.mode == "nonreactive")
-    path = store.path(idm.key)
-    before = json.loads(path.read_text())["payload"]["results"]
-    path.write_text(path.read_text()[:100])  # corrupted
+    # both IDM results corrupted: two evaluation tasks, run in two worker processes
+    paths = [store.path(o.key) for o in first.outcomes if o.cell.variant == "IDM"]
+    before = [json.loads(p.read_text())["payload"]["results"] for p in paths]
+    for p in paths:
+        p.write_text(p.read_text()[:100])
     third = run_experiment("baselines", [sumo], out, seeds=1, workers=2, progress=False, log=lines.append,
                            profile=PROFILE)
-    assert third.computed == 1 and third.reused == 9
+    assert third.computed == 2 and third.reused == 8
     assert any("unreadable" in ln for ln in lines)
-    after = json.loads(path.read_text())["payload"]["results"]
+    after = [json.loads(p.read_text())["payload"]["results"] for p in paths]
     strip = ("planner_ms_p50", "planner_ms_p99", "planner_ms_mean")  # timings differ, outcomes must not
-    assert [{k: v for k, v in r.items() if k not in strip} for r in after] == [
-        {k: v for k, v in r.items() if k not in strip} for r in before]
+    assert [[{k: v for k, v in r.items() if k not in strip} for r in rows] for rows in after] == [
+        [{k: v for k, v in r.items() if k not in strip} for r in rows] for rows in before]
 
 
 def test_cli_rejects_bad_requests(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -98,7 +99,7 @@ def test_the_benchmark_drops_candidates_where_the_tracked_expert_leaves_the_map(
 
     def bare_run(out: Path) -> _Run:  # a run over no input files (the candidates are given)
         run = _Run.__new__(_Run)
-        run.out, run.data, run.profile, run.pool, run.log = out, [], PROFILE, Pool(None, progress=False), print
+        run.out, run.data, run.profile, run.pool, run.log = out, [], PROFILE, Pool(progress=False), print
         run.inputs, run.art = [], out / "artefacts"
         return run
 

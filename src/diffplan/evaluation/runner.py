@@ -1,24 +1,21 @@
 """Evaluate a planner on many scenarios: simulate, score with nuPlan's metrics, collect results.
 
 Scenarios are independent and each run is deterministic, so results do not depend on the number
-of workers. With ``workers > 1`` the scenarios run as Ray tasks on a local Ray started bound to
-loopback (node address 127.0.0.1, no dashboard, token authentication with a per-run token kept in
-the environment, session files in a temporary folder removed afterwards, processes shut down), or
-on an existing cluster given by ``ray_address``. Ray 2.60's core gRPC servers still listen on the
-wildcard address and it offers no setting to restrict them; the token is what guards them.
+of workers. With ``workers > 1`` the scenarios run in a pool of local worker processes
+(``parallel_map``: multiprocessing's ``forkserver`` context, one compute thread each), which opens
+no network listener at all. Ray is only the scale-out path onto an existing cluster, given
+explicitly by ``ray_address``; joining one opens Ray's own listeners (core worker gRPC servers on
+the wildcard address; Ray 2.60 has no setting to keep them on loopback).
 """
 
 from __future__ import annotations
 
 import os
-import secrets
-import shutil
-import tempfile
+import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from functools import lru_cache
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from tqdm import tqdm
@@ -27,6 +24,8 @@ from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.metrics import CLS_METRICS, ScenarioScore, score_log
 from diffplan.scenario.datatypes import DataValidationError, Scenario
 from diffplan.sim.simulator import RunResult, SimConfig, run_scenario
+
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -88,46 +87,67 @@ def _evaluate_only(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> Sce
                               f"scenario: invalid ({exc})", {"scenario": str(exc)})
 
 
-@lru_cache(maxsize=1)
-def _process_token() -> str:
-    return secrets.token_hex(32)
+def _worker_init() -> None:
+    """One compute thread per worker process (the workers share the cores): torch, OpenMP and BLAS
+    read these variables when they load; a torch already loaded is set directly."""
+    os.environ.update(dict.fromkeys(("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"), "1"))
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def parallel_map(fn: Callable[..., R], jobs: Sequence[tuple[Any, ...]], workers: int = 1,
+                 ray: Any | None = None) -> Iterator[tuple[int, R]]:
+    """``(i, fn(*jobs[i]))`` for every job, in the order the jobs finish: as Ray tasks of one CPU
+    each when ``ray`` (a joined cluster, see ``ray_cluster``) is given, else in ``workers`` local
+    processes, or in this process when ``workers <= 1`` or there is a single job.
+
+    The local processes come from the ``forkserver`` context (no torch/numba state or threads
+    inherited) and talk to this one over pipes only. ``fn`` must be importable by name; a task
+    that raises, or a worker that dies, raises here and cancels the jobs not started. Ray tasks
+    are not retried either (``max_retries=0``)."""
+    if ray is not None:
+        remote = ray.remote(num_cpus=1, max_retries=0)(fn)
+        pending = {remote.remote(*args): i for i, args in enumerate(jobs)}
+        waiting = list(pending)
+        while waiting:
+            finished, waiting = ray.wait(waiting, num_returns=1)
+            for ref in finished:
+                yield pending[ref], ray.get(ref)
+        return
+    if workers <= 1 or len(jobs) <= 1:
+        for i, args in enumerate(jobs):
+            yield i, fn(*args)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    ctx = mp.get_context("forkserver")
+    # besides the main module (the default), the server imports this one (numpy, the simulator, the
+    # metrics; no torch, no numba) once and every worker forks from it; a no-op once the server runs
+    ctx.set_forkserver_preload(["__main__", __name__])
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init)
+    try:
+        futures = {pool.submit(fn, *args): i for i, args in enumerate(jobs)}
+        for future in as_completed(futures):
+            yield futures[future], future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 @contextmanager
-def local_ray(workers: int, address: str | None = None) -> Iterator[Any]:
-    """A Ray runtime: join ``address``, or start a private local one bound to 127.0.0.1 whose
-    session files live in a temporary folder removed on exit."""
-    if address:
-        import ray
-
-        ray.init(address=address, log_to_driver=False, configure_logging=False)
-        try:
-            yield ray
-        finally:
-            ray.shutdown()
+def ray_cluster(address: str | None) -> Iterator[Any]:
+    """The ``ray`` module joined to the cluster at ``address`` (shut down on exit), or None
+    without an address. Joining opens Ray's listeners in this process; it is never implicit."""
+    if not address:
+        yield None
         return
-    tmp = tempfile.mkdtemp(prefix="diffplan-ray-")
-    # token auth with a per-process token held only in the environment (no ~/.ray/auth_token file);
-    # one per process, because Ray's core keeps the first token it loaded for later runtimes too
-    env = {"RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": _process_token()}
-    saved = {k: os.environ.get(k) for k in env}
-    os.environ.update(env)
     import ray
-    from ray._raylet import Config  # type: ignore[attr-defined]
 
-    Config.initialize("")  # re-read RAY_AUTH_MODE if ray was imported before (as Ray's own token setup does)
+    ray.init(address=address, log_to_driver=False, configure_logging=False)
     try:
-        ray.init(num_cpus=workers, include_dashboard=False, _node_ip_address="127.0.0.1", _temp_dir=tmp,
-                 log_to_driver=False, configure_logging=False)
         yield ray
     finally:
         ray.shutdown()
-        shutil.rmtree(tmp, ignore_errors=True)
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
 
 
 def evaluate(scenarios: Sequence[Scenario], spec: PlannerSpec, cfg: SimConfig, workers: int = 1,
@@ -140,30 +160,23 @@ def evaluate(scenarios: Sequence[Scenario], spec: PlannerSpec, cfg: SimConfig, w
 def evaluate_grid(scenarios: Sequence[Scenario], runs: Sequence[tuple[PlannerSpec, SimConfig]], workers: int = 1,
                   ray_address: str | None = None, progress: bool = True,
                   on_result: Callable[[ScenarioResult], None] | None = None) -> list[list[ScenarioResult]]:
-    """Every (planner, config) of ``runs`` on every scenario, in one Ray runtime when ``workers > 1``
-    (started once, not once per planner): per run, the results in the order of ``scenarios``."""
+    """Every (planner, config) of ``runs`` on every scenario, as one pool of tasks when
+    ``workers > 1`` or ``ray_address`` is given (``parallel_map``): per run, the results in the
+    order of ``scenarios``; ``on_result`` sees each one as it finishes."""
     tasks = [(k, i) for k in range(len(runs)) for i in range(len(scenarios))]
     results: list[list[ScenarioResult | None]] = [[None] * len(scenarios) for _ in runs]
     desc = runs[0][0].name + f" {runs[0][1].mode}" if len(runs) == 1 else f"{len(runs)} planner runs"
-    with tqdm(total=len(tasks), desc=desc, disable=not progress, unit="scn") as bar:
-        def done(k: int, i: int, res: ScenarioResult) -> None:
+    with ray_cluster(ray_address) as ray, tqdm(total=len(tasks), desc=desc, disable=not progress, unit="scn") as bar:
+        if ray is not None:  # one object per scenario and run, shared by every task
+            scns: Sequence[Any] = [ray.put(s) for s in scenarios]
+            run_args: Sequence[tuple[Any, Any]] = [(ray.put(spec), ray.put(cfg)) for spec, cfg in runs]
+        else:
+            scns, run_args = scenarios, runs
+        jobs = [(scns[i], *run_args[k]) for k, i in tasks]
+        for t, res in parallel_map(_evaluate_only, jobs, workers, ray):
+            k, i = tasks[t]
             results[k][i] = res
             if on_result:
                 on_result(res)
             bar.update(1)
-
-        if workers <= 1 and not ray_address:
-            for k, i in tasks:
-                done(k, i, _evaluate_only(scenarios[i], *runs[k]))
-        else:
-            with local_ray(workers, ray_address) as ray:
-                remote = ray.remote(num_cpus=1)(_evaluate_only)
-                scn_refs = [ray.put(s) for s in scenarios]
-                run_refs = [(ray.put(spec), ray.put(cfg)) for spec, cfg in runs]
-                pending = {remote.remote(scn_refs[i], *run_refs[k]): (k, i) for k, i in tasks}
-                waiting = list(pending)
-                while waiting:
-                    finished, waiting = ray.wait(waiting, num_returns=1)
-                    for ref in finished:
-                        done(*pending[ref], ray.get(ref))
     return [[r for r in row if r is not None] for row in results]

@@ -11,8 +11,10 @@
 Artefacts are keyed like results (spec + data fingerprint + versions), so cells of any table that
 need the same dataset, LLM or model share it, across tables and across runs in the same OUT. A
 model run that was interrupted resumes from its last checkpoint. With ``workers > 1`` the LLM
-runs, the planner trainings and the (cell, mode, scenario) evaluations run as tasks on a private
-local Ray (``local_ray``), or on ``ray_address``; results do not depend on the worker count.
+runs, the planner trainings and the (cell, mode, scenario) evaluations run as tasks in local worker
+processes (``evaluation.runner.parallel_map``; no network listener), or as Ray tasks on the cluster
+at ``ray_address`` (an explicit option that opens Ray's listeners); results do not depend on the
+worker count.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from tqdm import tqdm
 
 from diffplan.errors import DataError, DiffplanError
 from diffplan.evaluation.planners import PlannerSpec
-from diffplan.evaluation.runner import ScenarioResult, evaluate_scenario, local_ray
+from diffplan.evaluation.runner import ScenarioResult, evaluate_scenario, parallel_map, ray_cluster
 from diffplan.evaluation.scenarios import round_robin, validation_scenarios
 from diffplan.experiments.cells import FULL, QUICK, TABLES, Cell, DataOptions, LLMOptions, Profile, table_cells
 from diffplan.experiments.store import Entry, ResultStore, digest, result_key, versions
@@ -168,33 +170,21 @@ def _linked_copy(src: Path, dst: Path) -> None:
 
 # ----------------------------------------------------------------------------- parallel map
 class Pool:
-    """Runs a function over jobs, in this process or as Ray tasks (one CPU each), with a bar."""
+    """Runs a function over jobs with a bar (``parallel_map``): in this process, in ``workers``
+    local processes, or as Ray tasks (one CPU each) on a joined cluster ``ray``."""
 
-    def __init__(self, ray: Any | None, progress: bool) -> None:
-        self.ray, self.progress = ray, progress
+    def __init__(self, workers: int = 1, ray: Any | None = None, progress: bool = True) -> None:
+        self.workers, self.ray, self.progress = workers, ray, progress
 
     def map(self, fn: Callable[..., Any], jobs: Sequence[tuple[Any, ...]], desc: str,
             on_done: Callable[[int, Any], None] | None = None) -> list[Any]:
         out: list[Any] = [None] * len(jobs)
         with tqdm(total=len(jobs), desc=desc, disable=not self.progress or not jobs, unit="job") as bar:
-            if self.ray is None:
-                for i, args in enumerate(jobs):
-                    out[i] = fn(*args)
-                    if on_done:
-                        on_done(i, out[i])
-                    bar.update(1)
-                return out
-            remote = self.ray.remote(num_cpus=1, max_retries=0)(fn)
-            pending = {remote.remote(*args): i for i, args in enumerate(jobs)}
-            waiting = list(pending)
-            while waiting:
-                done, waiting = self.ray.wait(waiting, num_returns=1)
-                for ref in done:
-                    i = pending[ref]
-                    out[i] = self.ray.get(ref)
-                    if on_done:
-                        on_done(i, out[i])
-                    bar.update(1)
+            for i, result in parallel_map(fn, jobs, self.workers, self.ray):
+                out[i] = result
+                if on_done:
+                    on_done(i, result)
+                bar.update(1)
         return out
 
 
@@ -480,12 +470,8 @@ def run_experiment(name: str, data: Sequence[Path | str], out: Path | str, seeds
     cells = table_cells(name, seeds, prof)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
-    use_ray = workers > 1 or ray_address is not None
-    if use_ray:
-        with local_ray(workers, ray_address) as ray:
-            outcomes, computed = _Run(root, paths, prof, Pool(ray, progress), log).run(cells)
-    else:
-        outcomes, computed = _Run(root, paths, prof, Pool(None, progress), log).run(cells)
+    with ray_cluster(ray_address) as ray:
+        outcomes, computed = _Run(root, paths, prof, Pool(workers, ray, progress), log).run(cells)
     info = {"profile": prof.name, "seeds": seeds, "machine": machine(), "data": [str(p) for p in paths]}
     md = tables.write_table(TABLES[name], outcomes, root, info)
     pngs = plots.write_plots(TABLES[name], outcomes, root)
