@@ -5,6 +5,21 @@ One frozen :class:`DeployConfig` travels to every node process as JSON (``to_jso
 ``from_json``). Maps are large, so the world never sends one: it sends a :class:`ScenarioRef`
 (data paths, format, scenario id) and each node loads the same scenario locally through a
 :class:`ScenarioLibrary`.
+
+Network exposure (``dds.loopback_config``): the middleware uses only the ``lo`` interface, no
+multicast, and discovery peers at 127.0.0.1 only, so no packet leaves the host; but Cyclone DDS
+11.0.1 binds its *receive* sockets (discovery and data unicast, 7400 + 250 x domain + 10/11 + 2 x
+participant index) to 0.0.0.0 whatever the configuration, so they accept datagrams sent to any
+address of the host; only its transmit socket is bound to 127.0.0.1. In its source
+(``src/core/ddsi/src/ddsi_udp.c``, ``ddsi_udp_create_conn``) ``DDSI_TRAN_QOS_RECV_UC`` and
+``RECV_MC`` set ``bind_to_any``; no option of 11.0.1 changes it (``NetworkInterface address=``,
+``ManySocketsMode`` do not; ``ExternalNetworkAddress`` is refused with only loopback;
+``Internal/BindUnicastToInterfaceAddr`` existed in February-March 2020 only). Upstream:
+eclipse-cyclonedds/cyclonedds issues #1923 ("Why UDP multicast and unicast socket are bound to
+INADDR_ANY") and #2090 ("Binding to INADDR_ANY even when configured for loopback"), both open;
+master after 11.0.1 (commit 913e3ef) binds per interface only when more than one is selected.
+Keep the host firewalled where that matters; ``tests/test_listeners.py`` marks it as an expected
+failure.
 """
 
 from __future__ import annotations
