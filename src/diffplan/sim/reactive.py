@@ -19,7 +19,7 @@ from functools import cached_property
 import numpy as np
 from numpy.typing import NDArray
 
-from diffplan.geometry import arc_length, dedupe_polyline, project_to_polyline
+from diffplan.geometry import arc_length, project_to_polyline, wrap_angle
 from diffplan.scenario.datatypes import AgentType, LightState, Scenario
 from diffplan.scenario.mapmatch import match_path
 from diffplan.sim.idm import IDMParams, idm_step
@@ -30,6 +30,10 @@ NOT_SPAWNED, ACTIVE, REMOVED = 0, 1, 2
 PATH_EXTENSION_M = 60.0
 LOOK_AHEAD_M = 80.0  # obstacles farther than this cannot lead
 MIN_TRAVEL_M = 1.0  # vehicles that move less replay the log (parked, or waiting the whole window)
+# logged positions closer than this to the last kept path point are dropped: a standing vehicle's
+# tracking jitter (decimetres, back and forth) is not a path, and segments that short give noise
+# for a direction
+MIN_SPACING_M = 0.5
 
 
 @dataclass(frozen=True)
@@ -44,16 +48,12 @@ class AgentPath:
     spawn_step: int  # absolute scenario step of the first pose
     xy: FloatArray  # (P, 2)
     s: FloatArray  # (P,) arc length
+    heading: FloatArray  # (P,) logged heading at each point (unwrapped), the box orientation
     lane: tuple[str | None, ...]  # matched lane per point
     speed_limit: FloatArray  # (P,) m/s, NaN unknown
     length: float
     width: float
     v0: float
-
-    @cached_property
-    def seg_heading(self) -> FloatArray:
-        d = np.diff(self.xy, axis=0)
-        return np.arctan2(d[:, 1], d[:, 0])
 
     @cached_property
     def lane_entries(self) -> tuple[tuple[float, str], ...]:
@@ -70,11 +70,15 @@ class AgentPath:
         return int(np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 2))
 
     def pose(self, s: float) -> FloatArray:
+        """(x, y, heading) at arc length ``s``: the heading is the logged box heading interpolated
+        between the path points (the path's own direction would turn the box with the track's
+        noise, e.g. sideways into the next lane while the vehicle waits at a light)."""
         s = min(max(s, 0.0), float(self.s[-1]))
         k = self.index(s)
         f = (s - self.s[k]) / max(self.s[k + 1] - self.s[k], 1e-9)
         xy = self.xy[k] + f * (self.xy[k + 1] - self.xy[k])
-        return np.array([xy[0], xy[1], self.seg_heading[k]])
+        h = self.heading[k] + f * (self.heading[k + 1] - self.heading[k])
+        return np.array([xy[0], xy[1], wrap_angle(h)])
 
 
 @dataclass(frozen=True, eq=False)
@@ -229,6 +233,18 @@ class ReactiveWorld:
         return None
 
 
+def _spaced(xy: FloatArray, spacing: float) -> NDArray[np.bool_]:
+    """Which points (P, 2) to keep: the first, then each one at least ``spacing`` from the last kept."""
+    keep = np.zeros(len(xy), dtype=bool)
+    last = 0
+    keep[0] = True
+    for k in range(1, len(xy)):
+        if np.hypot(*(xy[k] - xy[last])) >= spacing:
+            keep[k] = True
+            last = k
+    return keep
+
+
 def _build_path(scenario: Scenario, row: int) -> AgentPath | None:
     tr = scenario.tracks
     c = scenario.current_step
@@ -239,18 +255,19 @@ def _build_path(scenario: Scenario, row: int) -> AgentPath | None:
     heading = tr.heading[row, steps]
     if float(np.hypot(*(xy[-1] - xy[0]))) < MIN_TRAVEL_M and float(arc_length(xy)[-1]) < 2 * MIN_TRAVEL_M:
         return None
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=-1) > 0.05])
-    xy, heading = xy[keep], heading[keep]
+    keep = _spaced(xy, MIN_SPACING_M)
+    xy, heading = xy[keep], np.unwrap(heading[keep])
     if len(xy) < 2:
         return None
     end_dir = xy[-1] - xy[-2]
     end_dir = end_dir / max(np.linalg.norm(end_dir), 1e-9)
     ext = xy[-1] + end_dir * np.linspace(1.0, PATH_EXTENSION_M, 12)[:, None]
-    xy = dedupe_polyline(np.concatenate([xy, ext]))
-    heading = np.concatenate([heading, np.full(len(xy) - len(heading), np.arctan2(end_dir[1], end_dir[0]))])
-    lanes = tuple(match_path(scenario.map, xy, heading[: len(xy)]))
+    end_h = heading[-1] + wrap_angle(np.arctan2(end_dir[1], end_dir[0]) - heading[-1])
+    xy = np.concatenate([xy, ext])
+    heading = np.concatenate([heading, np.full(len(ext), end_h)])
+    lanes = tuple(match_path(scenario.map, xy, heading))
     limits = np.array([scenario.map.lanes[lid].speed_limit if lid else np.nan for lid in lanes])
     s0 = int(steps[0])
     speed0 = float(np.hypot(tr.vx[row, s0], tr.vy[row, s0]))
-    return AgentPath(row=row, spawn_step=s0, xy=xy, s=arc_length(xy), lane=lanes, speed_limit=limits,
+    return AgentPath(row=row, spawn_step=s0, xy=xy, s=arc_length(xy), heading=heading, lane=lanes, speed_limit=limits,
                      length=float(tr.length[row, s0]), width=float(tr.width[row, s0]), v0=speed0)
