@@ -23,7 +23,12 @@ from diffplan.planning.pdm import (
     build_observation,
 )
 from diffplan.planning.pdm.observation import ego_box
-from diffplan.planning.pdm.planner import brake_trajectory, needs_emergency_brake, offset_like
+from diffplan.planning.pdm.planner import (
+    brake_trajectory,
+    needs_emergency_brake,
+    offset_like,
+    start_offroad_tolerance,
+)
 from diffplan.planning.pdm.proposals import ProposalPath, idm_propagate
 from diffplan.planning.pdm.scorer import (
     EgoRollouts,
@@ -477,3 +482,39 @@ def test_config_is_validated() -> None:
         PDMConfig(proposal_steps=90)
     with pytest.raises(ValueError, match="speed_limit_fractions"):
         PDMConfig(speed_limit_fractions=(0.0, 1.0))
+
+
+# ---------------------------------------------------------------- where the map ends
+
+
+def test_stops_with_the_front_bumper_before_the_end_of_the_route() -> None:
+    # the route (and the map) ends at x = 400; PDM's path-end leader is the rear axle's, so its
+    # "rear length" must reach the front bumper or the ego stops with its nose off the map
+    scn = road_scenario([(360.0, 0.0, 0.0, 6.0)], steps=171)
+    run = run_scenario(scn, PDMClosedPlanner(), SimConfig())
+    assert run.failure == ""
+    front = run.log.ego.corners(run.log.vehicle)[:, :, 0].max(axis=1)
+    assert abs(run.log.ego.vx[-1]) < 0.1
+    assert front[-1] > 396.0 and front.max() < 400.0 - 0.5  # min gap 1 m, IDM creeps up to it
+
+
+def test_a_start_a_few_centimetres_off_the_map_does_not_zero_every_proposal() -> None:
+    # lane L0 spans y in [-1.75, 1.75]; the 2.0 m wide ego centred at y = -0.77 starts 2 cm off the
+    # road. PDM's no-margin check would score every proposal 0 and pick the slowest
+    scn = road_scenario([(10.0, -0.77, 0.0, 10.0)])
+    planner, inp = first_input(scn)
+    planner.compute_trajectory(inp)
+    step = planner.last_step
+    assert step is not None
+    centre = step.proposals.lateral == 0
+    assert step.scores.drivable_area[centre].min() == 1.0 and step.scores.total.max() > 0.5
+    assert step.proposals.target_velocity[step.chosen] > 0.2 * 15.0
+
+
+def test_start_offroad_tolerance() -> None:
+    veh = VehicleParameters.scaled_to(4.5, 2.0)
+    rear = veh.rear_axle_to_center
+    assert start_offroad_tolerance(ROAD, np.array([10.0 - rear, 0.0, 0.0]), veh) == 0.0
+    assert start_offroad_tolerance(ROAD, np.array([10.0 - rear, -0.77, 0.0]), veh) == pytest.approx(0.03)
+    # a start the metric already fails (>= 0.3 m off) gets no margin
+    assert start_offroad_tolerance(ROAD, np.array([10.0 - rear, -1.2, 0.0]), veh) == 0.0

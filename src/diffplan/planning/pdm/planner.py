@@ -14,21 +14,23 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 from numpy.typing import NDArray
 
 from diffplan.errors import DataError
 from diffplan.geometry import wrap_angle
 from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
 from diffplan.planning.pdm.config import PDMConfig
-from diffplan.planning.pdm.observation import PDMObservation, build_observation
+from diffplan.planning.pdm.observation import PDMObservation, build_observation, ego_box
 from diffplan.planning.pdm.proposals import ProposalGenerator, ProposalPath, Proposals, proposal_paths
 from diffplan.planning.pdm.scorer import EgoRollouts, PDMScores, ScoringMap, score_proposals
 from diffplan.planning.route_path import route_candidates, route_centerline, start_lane
-from diffplan.scenario.datatypes import LightState
+from diffplan.scenario.datatypes import LaneMap, LightState
 from diffplan.sim.controller import BicycleState, rollout
 from diffplan.sim.datatypes import EgoStates, VehicleParameters
 
 FloatArray = NDArray[np.float64]
+NUPLAN_DRIVABLE_THRESHOLD_M = 0.3  # drivable_area_compliance's max_violation_threshold
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,6 +101,24 @@ def offset_like(path: ProposalPath, progress: FloatArray, sim: FloatArray) -> Fl
     return out
 
 
+def start_offroad_tolerance(lane_map: LaneMap, pose: FloatArray, vehicle: VehicleParameters) -> float:
+    """How far (m) the ego's starting box already lies off the drivable surface, when that is less
+    than nuPlan's ``drivable_area_compliance`` threshold (0.3 m); else 0.
+
+    PDM marks a pose off-road when any corner is outside the surface, with no margin. On nuPlan the
+    logged start is on the map, but a map a few centimetres off the log puts the start outside: then
+    every proposal scores 0 at every step and the argmax falls to the first, slowest one (0.2 × the
+    limit) for the whole run. Widening the surface by the start's own offset (a centimetre more)
+    keeps PDM's rule for everything beyond it; a start the metric already fails gets no margin.
+    """
+    area = lane_map.drivable_area
+    if area.is_empty:
+        return 0.0
+    corners = ego_box(pose[0], pose[1], pose[2], vehicle)
+    d = float(np.max(shapely.distance(area, shapely.points(corners))))
+    return d + 0.01 if 0.0 < d < NUPLAN_DRIVABLE_THRESHOLD_M else 0.0
+
+
 def needs_emergency_brake(scores: PDMScores, ego_speed: float, cfg: PDMConfig) -> bool:
     """The best proposal collides at fault within the threshold and the ego is slow enough."""
     return bool(scores.collision_step[scores.best] * cfg.dt <= cfg.brake.time_to_infraction_s
@@ -130,8 +150,9 @@ class PDMClosedPlanner(Planner):
             raise DataError(self._init.scenario_id, "route", self._init.route,
                             f"no route centreline near the ego at ({pose[0]:.1f}, {pose[1]:.1f})")
         self._paths = proposal_paths(centerline, self.cfg.lateral_offsets)
-        self._smap = ScoringMap.build(self._init.map, self._candidates, self._paths[0].poses[:, :2],
-                                      self.cfg.scorer.drivable_area_tolerance_m)
+        tolerance = max(self.cfg.scorer.drivable_area_tolerance_m,
+                        start_offroad_tolerance(self._init.map, pose, self._init.vehicle))
+        self._smap = ScoringMap.build(self._init.map, self._candidates, self._paths[0].poses[:, :2], tolerance)
 
     def _speed_limit(self, pose: FloatArray) -> float:
         """Limit of the on-route lane the ego is on now (NaN when unknown)."""

@@ -4,8 +4,8 @@ The paths are the route centreline and copies offset 1 m to either side, built o
 Every step each proposal unrolls PDM's IDM (acceleration exponent 10, forward Euler) along its
 path for 4 s at 0.1 s. The leader is the forecast obstacle nearest to the ego box among those whose
 centroid lies ahead on the path inside the driving corridor (the path ahead buffered by half the
-ego width), refreshed every 2nd step; with none, the end of the path. The chosen proposal is later
-continued the same way to 8 s.
+ego width), refreshed every 2nd step; with none, the end of the path, where the front bumper
+stops. The chosen proposal is later continued the same way to 8 s.
 
 One deliberate difference: PDM refreshes leaders at even steps only, so its first step reads an
 all-zero leader (a leader at progress 0, i.e. behind the ego) and brakes hard for 0.1 s; here the
@@ -152,7 +152,13 @@ class ProposalGenerator:
         self._base = np.concatenate([[0.0], np.cumsum(self._lengths + 1.0)[:-1]])
         self._table_s = np.concatenate([p.s + b for p, b in zip(paths, self._base)])
         self._table = np.concatenate([p.poses for p in paths])
-        self._free = np.stack([self._lengths, np.zeros(len(paths)), np.full(len(paths), vehicle.length / 2)], axis=-1)
+        # the path end as a standing leader: PDM gives it "rear length" half the ego length, but its
+        # progress is the rear axle's, so the ego would stop with its front bumper
+        # front_length - length / 2 - min_gap past the end (0.46 m for the Pacifica). On nuPlan the
+        # route runs past the horizon; here it can end where the map ends, so the front bumper is
+        # stopped min_gap before the end instead
+        self._free = np.stack([self._lengths, np.zeros(len(paths)), np.full(len(paths), vehicle.front_length)],
+                              axis=-1)
         self._hits: NDArray[np.bool_] | None = None  # (P, S, O): object in path p's corridor at sample k
         self._obj_s = np.zeros(0)  # (P, S, O): its centroid's arc length on path p (where hit)
 
