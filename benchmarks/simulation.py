@@ -3,8 +3,9 @@
     python benchmarks/simulation.py [--quick] [--data PATH ...]
 
 Measures simulated seconds per wall second on one core for each planner (non-reactive and
-reactive), PDM-Closed's planning time per step (p50/p99; tuplan_garage reports ~91 ms on its
-hardware, our target is < 30 ms p50 here), and the scaling of ``evaluate`` with ``--workers``.
+reactive), the planning time per step of IDM and PDM-Closed side by side on the same scenarios
+(p50/p99; tuplan_garage reports ~91 ms for PDM-Closed on its hardware, our target is < 30 ms p50
+here), and the scaling of ``evaluate`` with ``--workers``.
 Scenarios: SUMO traffic generated into a temporary folder (the embedded default), plus
 ``../shared/data`` when present. The last line is ``RESULT {json}``.
 """
@@ -31,10 +32,12 @@ from diffplan.evaluation.planners import PlannerSpec, build_planner  # noqa: E40
 from diffplan.evaluation.runner import evaluate  # noqa: E402
 from diffplan.evaluation.scenarios import load_scenarios  # noqa: E402
 from diffplan.scenario import sumo_gen  # noqa: E402
+from diffplan.sim.datatypes import Mode  # noqa: E402
 from diffplan.sim.simulator import SimConfig, run_scenario  # noqa: E402
 
 DEFAULT_DATA = Path(os.environ.get("DIFFPLAN_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 PLANNERS = ("log-replay", "idm", "pdm-closed")
+PDM_TARGET_P50_MS = 30.0
 
 
 def main() -> None:
@@ -56,7 +59,7 @@ def main() -> None:
     for col in ("planner", "mode", "sim s / wall s", "step p50 ms", "step p99 ms", "failures"):
         table.add_column(col, justify="left" if col in ("planner", "mode") else "right")
     result: dict[str, object] = {"num_scenarios": len(picked)}
-    modes = ("nonreactive",) if args.quick else ("nonreactive", "reactive")
+    modes: tuple[Mode, ...] = ("nonreactive",) if args.quick else ("nonreactive", "reactive")
     for name in PLANNERS:
         for mode in modes:
             sim_s, wall, steps, failures = 0.0, 0.0, [], 0
@@ -75,10 +78,16 @@ def main() -> None:
             result[f"{key}_{mode}_sim_s_per_wall_s"] = round(ratio, 3)
             if mode == "nonreactive":
                 result[f"{key}_sim_s_per_wall_s"] = round(ratio, 3)
-            if name == "pdm-closed" and mode == "nonreactive":
-                result["pdm_closed_step_p50_ms"] = round(p50, 2)
-                result["pdm_closed_step_p99_ms"] = round(p99, 2)
+            if name in ("idm", "pdm-closed") and mode == "nonreactive":
+                result[f"{key}_step_p50_ms"] = round(p50, 2)
+                result[f"{key}_step_p99_ms"] = round(p99, 2)
     console.print(table)
+    pdm, idm = result["pdm_closed_step_p50_ms"], result["idm_step_p50_ms"]
+    assert isinstance(pdm, float) and isinstance(idm, float)
+    result["pdm_closed_over_idm_step_p50"] = round(pdm / idm, 2)
+    console.print(f"planner step p50 (non-reactive, same scenarios): PDM-Closed {pdm:.1f} ms vs IDM {idm:.1f} ms "
+                  f"({pdm / idm:.1f}x); target PDM-Closed < {PDM_TARGET_P50_MS:.0f} ms: "
+                  f"{'met' if pdm < PDM_TARGET_P50_MS else 'NOT met'}")
     if not args.quick:
         scale = Table(title="evaluate --workers scaling (PDM-Closed, non-reactive, same scenarios)")
         scale.add_column("workers", justify="right")

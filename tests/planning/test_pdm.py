@@ -518,3 +518,58 @@ def test_start_offroad_tolerance() -> None:
     assert start_offroad_tolerance(ROAD, np.array([10.0 - rear, -0.77, 0.0]), veh) == pytest.approx(0.03)
     # a start the metric already fails (>= 0.3 m off) gets no margin
     assert start_offroad_tolerance(ROAD, np.array([10.0 - rear, -1.2, 0.0]), veh) == 0.0
+
+
+# ---------------------------------------------------------------- leader search against a plain reference
+
+
+def reference_leaders(planner: PDMClosedPlanner, step: PDMStep, t: int) -> np.ndarray:
+    """PDM's ``_update_leading_agents`` written out per proposal with fresh shapely geometry: the
+    corridor objects (path ahead buffered by half the ego width), those whose centroid projects
+    ahead of the proposal's progress at t - 1, the nearest by box distance; else the path end."""
+    obs, props, veh = step.observation, step.proposals, planner._init.vehicle  # type: ignore[union-attr]
+    k = min(t // obs.sample_res, obs.num_samples - 1)
+    reach = float(props.target_velocity.max()) * CFG.trajectory_steps * CFG.dt
+    out = np.zeros((len(props), 3))
+    for b in range(len(props)):
+        path = planner._paths[int(props.lateral[b])]
+        start = float(props.progress[b, 0])
+        corridor = path.substring(start, start + reach).buffer(veh.width / 2, cap_style="square")
+        prev = float(props.progress[b, t - 1])
+        pose = path.interpolate(np.array([prev]))[0]
+        ego = shapely.Polygon(ego_box(pose[0], pose[1], pose[2], veh))
+        best: tuple[float, int] | None = None
+        for o in range(obs.num_objects):
+            if obs.ignored[o]:
+                continue
+            poly = obs.polygons(np.array([k]), np.array([o]))[0]
+            if not corridor.intersects(poly):
+                continue
+            s_obj = path.project(obs.centroids[k, o][None], start - veh.length, start + reach + veh.length)[0]
+            if s_obj <= prev:
+                continue
+            d = float(ego.distance(poly))
+            if best is None or d < best[0]:
+                best = (d, o)
+        if best is None:
+            out[b] = (path.length, 0.0, veh.front_length)
+        else:
+            d, o = best
+            out[b] = (prev + d, obs.speed[o] * np.cos(obs.heading[o] - pose[2]), 0.0)
+    return out
+
+
+@pytest.mark.parametrize("lights", [None, {"L0_1": LightState.RED, "L1_1": LightState.RED}])
+def test_leaders_match_a_per_proposal_reference(lights: dict[str, LightState] | None) -> None:
+    scn = busy_road(81)
+    if lights:
+        tl_ids = tuple(lights)
+        scn = replace(scn, traffic_lights=type(scn.traffic_lights)(
+            tl_ids, np.array([[int(lights[i])] * 81 for i in tl_ids], np.int8)))
+    planner, inp = first_input(scn)
+    planner.compute_trajectory(inp)
+    step = planner.last_step
+    assert step is not None and step.observation.num_objects > 15
+    for t in (1, 2, 10, 24, 40):
+        np.testing.assert_allclose(step.proposals.leader[:, t], reference_leaders(planner, step, t), rtol=0,
+                                   atol=1e-9)

@@ -161,6 +161,7 @@ class ProposalGenerator:
                               axis=-1)
         self._hits: NDArray[np.bool_] | None = None  # (P, S, O): object in path p's corridor at sample k
         self._obj_s = np.zeros(0)  # (P, S, O): its centroid's arc length on path p (where hit)
+        self._polygons = np.empty((0, 0), dtype=object)  # (S, O): shapely polygons, built where near
 
     def generate(self, ego_pose: FloatArray, ego_speed: float, speed_limit: float) -> Proposals:
         """Proposals (paths × speed fractions, path-major) over ``cfg.proposal_steps`` from the
@@ -228,6 +229,7 @@ class ProposalGenerator:
         k, o = np.nonzero(near.any(axis=0))
         polygons = np.empty(shape[1:], dtype=object)
         polygons[k, o] = obs.polygons(k, o)
+        self._polygons = polygons  # the leader search reuses them every step
         for p, (path, corridor) in enumerate(zip(self.paths, corridors)):
             k, o = np.nonzero(near[p])
             if len(k) == 0:
@@ -253,7 +255,7 @@ class ProposalGenerator:
             return out
         pose = self._poses(st.lateral[rows], prev[rows])
         ego = shapely.polygons(ego_box(pose[:, 0], pose[:, 1], pose[:, 2], self.vehicle))
-        dist = np.asarray(shapely.distance(ego, self.obs.polygons(np.full(len(objs), k), objs)), dtype=np.float64)
+        dist = np.asarray(shapely.distance(ego, self._polygons[k, objs]), dtype=np.float64)
         order = np.lexsort((dist, rows))
         first = order[np.concatenate([[True], rows[order][1:] != rows[order][:-1]])]
         r, o = rows[first], objs[first]
