@@ -22,7 +22,7 @@ from diffplan.planning.pdm import (
     PDMStep,
     build_observation,
 )
-from diffplan.planning.pdm.observation import ego_box
+from diffplan.planning.pdm.observation import box_distance, ego_box
 from diffplan.planning.pdm.planner import (
     brake_trajectory,
     needs_emergency_brake,
@@ -573,3 +573,19 @@ def test_leaders_match_a_per_proposal_reference(lights: dict[str, LightState] | 
     for t in (1, 2, 10, 24, 40):
         np.testing.assert_allclose(step.proposals.leader[:, t], reference_leaders(planner, step, t), rtol=0,
                                    atol=1e-9)
+
+
+def test_box_distance_agrees_with_shapely() -> None:
+    rng = np.random.default_rng(0)
+    n = 400
+    a = box_corners(rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), rng.uniform(-np.pi, np.pi, n),
+                    rng.uniform(1, 5, n), rng.uniform(0.5, 2.5, n))
+    b = box_corners(rng.uniform(-6, 6, n), rng.uniform(-6, 6, n), rng.uniform(-np.pi, np.pi, n),
+                    rng.uniform(1, 5, n), rng.uniform(0.5, 2.5, n))
+    # plus boxes that touch along an edge or at a corner, and one inside another
+    a = np.concatenate([a, box_corners(np.zeros(3), np.zeros(3), np.zeros(3), np.full(3, 4.0), np.full(3, 2.0))])
+    b = np.concatenate([b, box_corners(np.array([4.0, 4.0, 0.5]), np.array([0.0, 2.0, 0.0]), np.zeros(3),
+                                       np.array([4.0, 4.0, 1.0]), np.array([2.0, 2.0, 0.5]))])
+    expected = shapely.distance(shapely.polygons(a), shapely.polygons(b))
+    assert (expected == 0).sum() > 50 and (expected > 0).sum() > 50
+    np.testing.assert_allclose(box_distance(a, b), expected, rtol=0, atol=1e-12)

@@ -33,6 +33,30 @@ def ego_box(x: FloatArray, y: FloatArray, heading: FloatArray, vehicle: VehicleP
     return box_corners(cx, cy, heading, np.full(np.shape(x), vehicle.length), np.full(np.shape(x), vehicle.width))
 
 
+def _point_segment_distances(p: FloatArray, q: FloatArray) -> FloatArray:
+    """(K, 4, 4) distances of the corners p (K, 4, 2) to the edges of the boxes q (K, 4, 2)."""
+    a = q
+    ab = np.roll(q, -1, axis=1) - q  # (K, 4, 2) edge vectors
+    rel = p[:, :, None, :] - a[:, None, :, :]  # (K, 4 points, 4 edges, 2)
+    u = np.clip((rel * ab[:, None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12)[:, None], 0.0, 1.0)
+    return np.asarray(np.linalg.norm(rel - u[..., None] * ab[:, None], axis=-1))
+
+
+def box_distance(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Distance (K,) between the convex boxes a, b (K, 4, 2), 0 when they overlap or touch: what
+    shapely's polygon distance gives, in closed form (separating axes, then the nearest corner-edge
+    pair, which is where two disjoint convex polygons come closest)."""
+    def normals(c: FloatArray) -> FloatArray:
+        e = np.roll(c, -1, axis=1) - c
+        return np.stack([-e[..., 1], e[..., 0]], axis=-1)
+
+    axes = np.concatenate([normals(a), normals(b)], axis=1)  # (K, 8, 2)
+    pa, pb = np.einsum("knd,kad->kan", a, axes), np.einsum("kmd,kad->kam", b, axes)
+    overlap = np.all((pa.max(-1) >= pb.min(-1)) & (pb.max(-1) >= pa.min(-1)), axis=1)
+    d = np.minimum(_point_segment_distances(a, b).min(axis=(1, 2)), _point_segment_distances(b, a).min(axis=(1, 2)))
+    return np.asarray(np.where(overlap, 0.0, d))
+
+
 @dataclass(frozen=True, eq=False)
 class PDMObservation:
     """O objects (Ob boxes first, then red-light lanes) at S sample times t_k = k · res · dt.

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from diffplan.geometry import arc_length, dedupe_polyline, wrap_angle
 from diffplan.planning.pdm.config import PDMConfig
-from diffplan.planning.pdm.observation import PDMObservation, ego_box
+from diffplan.planning.pdm.observation import PDMObservation, box_distance, ego_box
 from diffplan.planning.route_path import Centerline
 from diffplan.sim.datatypes import VehicleParameters
 from diffplan.sim.idm import IDMParams
@@ -254,8 +254,13 @@ class ProposalGenerator:
         if len(rows) == 0:
             return out
         pose = self._poses(st.lateral[rows], prev[rows])
-        ego = shapely.polygons(ego_box(pose[:, 0], pose[:, 1], pose[:, 2], self.vehicle))
-        dist = np.asarray(shapely.distance(ego, self._polygons[k, objs]), dtype=np.float64)
+        corners = ego_box(pose[:, 0], pose[:, 1], pose[:, 2], self.vehicle)
+        dist = np.empty(len(rows))
+        box = objs < self.obs.num_boxes  # boxes in closed form, red lanes (any polygon) with shapely
+        dist[box] = box_distance(corners[box], self.obs.corners[k, objs[box]])
+        if not box.all():
+            lanes = ~box
+            dist[lanes] = shapely.distance(shapely.polygons(corners[lanes]), self._polygons[k, objs[lanes]])
         order = np.lexsort((dist, rows))
         first = order[np.concatenate([[True], rows[order][1:] != rows[order][:-1]])]
         r, o = rows[first], objs[first]
