@@ -108,14 +108,22 @@ def test_worker_processes_give_the_serial_results_and_leave_nothing_behind() -> 
     assert home_ray.exists() == had_home_ray  # no Ray was started
 
 
-def _torch_threads(_: int) -> int:
+def _threads(_: int) -> tuple[int, int]:
+    """torch's intra-op threads, and the threads of the process after a BLAS product."""
     import torch
 
-    return int(torch.get_num_threads())
+    np.ones((300, 300)) @ np.ones((300, 300))
+    return int(torch.get_num_threads()), int(Path("/proc/self/status").read_text().split("Threads:")[1].split()[0])
 
 
 def test_worker_processes_run_one_thread_each_and_raise_a_failed_task() -> None:
-    assert sorted(parallel_map(_torch_threads, [(0,), (1,)], workers=2)) == [(0, 1), (1, 1)]
+    # in a fresh interpreter: the forkserver is started once per process, by whichever pool comes first
+    code = ("from diffplan.evaluation.runner import parallel_map\n"
+            "from tests.evaluation.test_evaluation import _threads\n"
+            "print(sorted(parallel_map(_threads, [(0,), (1,)], workers=2)))")
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=300)
+    assert out.stdout.strip().splitlines()[-1:] == ["[(0, (1, 1)), (1, (1, 1))]"], out.stderr[-2000:]
     with pytest.raises(ValueError, match="'not a number'"):
         list(parallel_map(int, [("1",), ("not a number",), ("3",)], workers=2))
 

@@ -87,10 +87,37 @@ def _evaluate_only(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> Sce
                               f"scenario: invalid ({exc})", {"scenario": str(exc)})
 
 
+#: one compute thread per worker process: the workers share the cores, and OpenBLAS threads that
+#: wait for a busy core cost several times the CPU of one thread (measured: a 200 x 200 matmul 4x)
+_ONE_THREAD = dict.fromkeys(("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"), "1")
+
+
+def forkserver_context() -> Any:
+    """multiprocessing's ``forkserver`` context, its server started (once per process) with one
+    thread in its environment and this module imported: numpy's OpenBLAS fixes its thread count
+    when it loads, in the server, and every worker forked from it inherits that. A server that
+    another pool of this process started first is used as it is."""
+    import multiprocessing as mp
+    from multiprocessing import forkserver
+
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload(["__main__", __name__])  # the default, and this module (no torch, no numba)
+    saved = {k: os.environ.get(k) for k in _ONE_THREAD}
+    os.environ.update(_ONE_THREAD)
+    try:
+        forkserver.ensure_running()
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+    return ctx
+
+
 def _worker_init() -> None:
-    """One compute thread per worker process (the workers share the cores): torch, OpenMP and BLAS
-    read these variables when they load; a torch already loaded is set directly."""
-    os.environ.update(dict.fromkeys(("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"), "1"))
+    """One compute thread for what the worker loads later; a torch already loaded is set directly."""
+    os.environ.update(_ONE_THREAD)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
 
@@ -118,14 +145,9 @@ def parallel_map(fn: Callable[..., R], jobs: Sequence[tuple[Any, ...]], workers:
         for i, args in enumerate(jobs):
             yield i, fn(*args)
         return
-    import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    ctx = mp.get_context("forkserver")
-    # besides the main module (the default), the server imports this one (numpy, the simulator, the
-    # metrics; no torch, no numba) once and every worker forks from it; a no-op once the server runs
-    ctx.set_forkserver_preload(["__main__", __name__])
-    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx, initializer=_worker_init)
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=forkserver_context(), initializer=_worker_init)
     try:
         futures = {pool.submit(fn, *args): i for i, args in enumerate(jobs)}
         for future in as_completed(futures):
