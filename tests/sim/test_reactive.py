@@ -59,3 +59,21 @@ def test_the_heading_follows_the_logged_heading_along_a_curve() -> None:
         pose = path.pose(s)
         expected = np.arctan2(pose[0] - 100.0, 50.0 - pose[1])  # the tangent direction at that point
         assert abs(pose[2] - expected) < 0.02
+
+
+def test_the_ego_starts_with_the_bicycles_yaw_rate_not_the_logs_heading_noise() -> None:
+    # a logged ego standing still whose heading jumps by 0.05 rad for one step just after the start
+    # (tracker noise): the log's finite-difference yaw rate there is 0.25 rad/s, which a bicycle
+    # cannot have at 0 m/s
+    from diffplan.metrics import compute_metrics
+    from diffplan.sim.simulator import SimWorld
+
+    scn = road_scenario([(20.0, 0.0, 0.0, 0.0)])
+    tr = scn.tracks
+    h = tr.heading.copy()
+    h[0, scn.current_step + 1] = 0.05
+    scn = replace(scn, tracks=replace(tr, heading=h))
+    state = SimWorld(scn).initial_state()
+    assert abs(float(state.ego.yaw_rate[0])) < 1e-9
+    run = run_scenario(scn, StandStill())
+    assert compute_metrics(run.log, ("ego_is_comfortable",))["ego_is_comfortable"].score == 1.0

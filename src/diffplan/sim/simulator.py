@@ -26,8 +26,10 @@ Controller = Literal["lqr", "perfect"]
 #: the closed-loop protocol's revision: bump it when a change to the simulator, its planners'
 #: reference behaviour or the metrics changes scores with no setting changed, so that stored
 #: experiment results computed under the old rules are recomputed (2: logged states start with a
-#: path-curvature steering angle, log replay is tracked against the log)
-PROTOCOL_VERSION = 2
+#: path-curvature steering angle, log replay is tracked against the log; 3: the ego starts with the
+#: bicycle's yaw rate for that steering angle, reactive agents show their logged heading along a
+#: path cleared of standing jitter)
+PROTOCOL_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -100,9 +102,15 @@ class SimWorld:
     def initial_state(self) -> SimState:
         c = self.scenario.current_step
         e = self.expert
-        ego = BicycleState(x=e.x[c:c + 1], y=e.y[c:c + 1], heading=e.heading[c:c + 1], v=e.vx[c:c + 1],
-                           accel=e.ax[c:c + 1], steering=e.steering_angle[c:c + 1], steering_rate=np.zeros(1),
-                           yaw_rate=e.yaw_rate[c:c + 1], yaw_accel=np.zeros(1))
+        # the yaw rate the bicycle itself has at the logged speed and (path-curvature) steering angle:
+        # the log's finite-difference yaw rate is heading noise at a standstill (e.g. -0.24 rad/s at
+        # 6 mm/s), and the bicycle's first step would reset it to v tan(steering) / L, a yaw
+        # acceleration spike the comfort metric reads at t = 0 whatever the planner does
+        v = e.vx[c:c + 1]
+        steering = e.steering_angle[c:c + 1]
+        ego = BicycleState(x=e.x[c:c + 1], y=e.y[c:c + 1], heading=e.heading[c:c + 1], v=v,
+                           accel=e.ax[c:c + 1], steering=steering, steering_rate=np.zeros(1),
+                           yaw_rate=v * np.tan(steering) / self.cfg.vehicle.wheelbase, yaw_accel=np.zeros(1))
         return SimState(0, ego, self.reactive.initial_state() if self.reactive else None)
 
     def step(self, state: SimState, trajectory: Trajectory) -> SimState:
