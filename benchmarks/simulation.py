@@ -31,6 +31,7 @@ from rich.table import Table  # noqa: E402
 from diffplan.evaluation.planners import PlannerSpec, build_planner  # noqa: E402
 from diffplan.evaluation.runner import evaluate  # noqa: E402
 from diffplan.evaluation.scenarios import load_scenarios  # noqa: E402
+from diffplan.planning.interface import Planner, PlannerInput, Trajectory  # noqa: E402
 from diffplan.scenario import sumo_gen  # noqa: E402
 from diffplan.sim.datatypes import Mode  # noqa: E402
 from diffplan.sim.simulator import SimConfig, run_scenario  # noqa: E402
@@ -38,6 +39,22 @@ from diffplan.sim.simulator import SimConfig, run_scenario  # noqa: E402
 DEFAULT_DATA = Path(os.environ.get("DIFFPLAN_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 PLANNERS = ("log-replay", "idm", "pdm-closed")
 PDM_TARGET_P50_MS = 30.0
+
+
+def with_cpu_clock(planner: Planner, out: list[float]) -> Planner:
+    """The planner with its ``compute_trajectory`` also timed in process CPU time (ms, into
+    ``out``): on a shared machine the wall-clock step time mostly measures the other jobs."""
+    compute = planner.compute_trajectory
+
+    def timed(inp: PlannerInput) -> Trajectory:
+        t = time.process_time()
+        try:
+            return compute(inp)
+        finally:
+            out.append((time.process_time() - t) * 1e3)
+
+    planner.compute_trajectory = timed  # type: ignore[method-assign]
+    return planner
 
 
 def main() -> None:
@@ -56,15 +73,16 @@ def main() -> None:
     rng = np.random.default_rng(0)
     picked = [scenarios[i] for i in sorted(rng.choice(len(scenarios), size=min(n, len(scenarios)), replace=False))]
     table = Table(title=f"closed loop on {len(picked)} scenarios (one core, 15 s each)")
-    for col in ("planner", "mode", "sim s / wall s", "step p50 ms", "step p99 ms", "failures"):
+    for col in ("planner", "mode", "sim s / wall s", "step p50 ms", "step p99 ms", "step cpu p50 ms", "failures"):
         table.add_column(col, justify="left" if col in ("planner", "mode") else "right")
     result: dict[str, object] = {"num_scenarios": len(picked)}
     modes: tuple[Mode, ...] = ("nonreactive",) if args.quick else ("nonreactive", "reactive")
     for name in PLANNERS:
         for mode in modes:
             sim_s, wall, steps, failures = 0.0, 0.0, [], 0
+            cpu: list[float] = []
             for scn in picked:
-                planner = build_planner(PlannerSpec(name), scn)
+                planner = with_cpu_clock(build_planner(PlannerSpec(name), scn), cpu)
                 t = time.perf_counter()
                 run = run_scenario(scn, planner, SimConfig(mode=mode))
                 wall += time.perf_counter() - t
@@ -73,7 +91,8 @@ def main() -> None:
                 failures += bool(run.failure)
             ratio = sim_s / wall
             p50, p99 = float(np.percentile(steps, 50)), float(np.percentile(steps, 99))
-            table.add_row(name, mode, f"{ratio:.2f}", f"{p50:.1f}", f"{p99:.1f}", str(failures))
+            cpu50 = float(np.percentile(cpu, 50))
+            table.add_row(name, mode, f"{ratio:.2f}", f"{p50:.1f}", f"{p99:.1f}", f"{cpu50:.1f}", str(failures))
             key = name.replace("-", "_")
             result[f"{key}_{mode}_sim_s_per_wall_s"] = round(ratio, 3)
             if mode == "nonreactive":
@@ -81,13 +100,16 @@ def main() -> None:
             if name in ("idm", "pdm-closed") and mode == "nonreactive":
                 result[f"{key}_step_p50_ms"] = round(p50, 2)
                 result[f"{key}_step_p99_ms"] = round(p99, 2)
+                result[f"{key}_step_cpu_p50_ms"] = round(cpu50, 2)
     console.print(table)
     pdm, idm = result["pdm_closed_step_p50_ms"], result["idm_step_p50_ms"]
     assert isinstance(pdm, float) and isinstance(idm, float)
     result["pdm_closed_over_idm_step_p50"] = round(pdm / idm, 2)
+    pdm_cpu, idm_cpu = result["pdm_closed_step_cpu_p50_ms"], result["idm_step_cpu_p50_ms"]
     console.print(f"planner step p50 (non-reactive, same scenarios): PDM-Closed {pdm:.1f} ms vs IDM {idm:.1f} ms "
-                  f"({pdm / idm:.1f}x); target PDM-Closed < {PDM_TARGET_P50_MS:.0f} ms: "
-                  f"{'met' if pdm < PDM_TARGET_P50_MS else 'NOT met'}")
+                  f"({pdm / idm:.1f}x); CPU time {pdm_cpu} ms vs {idm_cpu} ms; target PDM-Closed < "
+                  f"{PDM_TARGET_P50_MS:.0f} ms: {'met' if pdm < PDM_TARGET_P50_MS else 'NOT met'} "
+                  f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     if not args.quick:
         scale = Table(title="evaluate --workers scaling (PDM-Closed, non-reactive, same scenarios)")
         scale.add_column("workers", justify="right")
