@@ -55,9 +55,11 @@ def _generate(out: Path, minutes: float, console: Console, workers: int) -> list
         else:
             jobs.append((network, out, minutes, seed))
     if workers > 1 and len(jobs) > 1:
-        import multiprocessing as mp
+        from diffplan.evaluation.runner import forkserver_context
+        from diffplan.parallel import worker_init
 
-        with mp.get_context("forkserver").Pool(min(workers, len(jobs))) as pool:
+        # the evaluation's server (one BLAS thread, its module preloaded), started here first
+        with forkserver_context().Pool(min(workers, len(jobs)), initializer=worker_init) as pool:
             for path in pool.imap_unordered(_generate_one, jobs):
                 console.print(f"generated {path}")
     else:

@@ -1,4 +1,5 @@
-"""Eclipse Cyclone DDS, bound to loopback: one participant per node, writers and readers with
+"""Eclipse Cyclone DDS on the loopback interface (its receive sockets still bind 0.0.0.0, an
+upstream limit: see deploy/config.py): one participant per node, writers and readers with
 explicit QoS, and receive-side validation that logs and drops bad messages instead of raising.
 
 The domain is created from a generated configuration (written to a private temporary folder,

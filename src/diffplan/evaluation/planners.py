@@ -1,4 +1,4 @@
-"""Planners by name, built per scenario from a small frozen spec (so Ray workers can build them)."""
+"""Planners by name, built per scenario from a small frozen spec (so worker processes can build them)."""
 
 from __future__ import annotations
 

@@ -10,8 +10,6 @@ the wildcard address; Ray 2.60 has no setting to keep them on loopback).
 
 from __future__ import annotations
 
-import os
-import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -22,6 +20,8 @@ from tqdm import tqdm
 
 from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.metrics import CLS_METRICS, ScenarioScore, score_log
+from diffplan.parallel import forkserver_context as _forkserver_context
+from diffplan.parallel import worker_init
 from diffplan.scenario.datatypes import DataValidationError, Scenario
 from diffplan.sim.simulator import RunResult, SimConfig, run_scenario
 
@@ -89,37 +89,9 @@ def _evaluate_only(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> Sce
 
 #: one compute thread per worker process: the workers share the cores, and OpenBLAS threads that
 #: wait for a busy core cost several times the CPU of one thread (measured: a 200 x 200 matmul 4x)
-_ONE_THREAD = dict.fromkeys(("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"), "1")
-
-
 def forkserver_context() -> Any:
-    """multiprocessing's ``forkserver`` context, its server started (once per process) with one
-    thread in its environment and this module imported: numpy's OpenBLAS fixes its thread count
-    when it loads, in the server, and every worker forked from it inherits that. A server that
-    another pool of this process started first is used as it is."""
-    import multiprocessing as mp
-    from multiprocessing import forkserver
-
-    ctx = mp.get_context("forkserver")
-    ctx.set_forkserver_preload(["__main__", __name__])  # the default, and this module (no torch, no numba)
-    saved = {k: os.environ.get(k) for k in _ONE_THREAD}
-    os.environ.update(_ONE_THREAD)
-    try:
-        forkserver.ensure_running()
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
-    return ctx
-
-
-def _worker_init() -> None:
-    """One compute thread for what the worker loads later; a torch already loaded is set directly."""
-    os.environ.update(_ONE_THREAD)
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
+    """The clean worker context (``diffplan.parallel``), this module preloaded in its server."""
+    return _forkserver_context([__name__])
 
 
 def parallel_map(fn: Callable[..., R], jobs: Sequence[tuple[Any, ...]], workers: int = 1,
@@ -147,7 +119,7 @@ def parallel_map(fn: Callable[..., R], jobs: Sequence[tuple[Any, ...]], workers:
         return
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=forkserver_context(), initializer=_worker_init)
+    pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=forkserver_context(), initializer=worker_init)
     try:
         futures = {pool.submit(fn, *args): i for i, args in enumerate(jobs)}
         for future in as_completed(futures):

@@ -285,10 +285,10 @@ def _recording_results(tmp: Path, options: dict[str, Any], aug: AugmentConfig, c
     if workers <= 1 or len(jobs) <= 1:
         yield from map(_build_job, jobs)
         return
-    import multiprocessing as mp
+    from diffplan.parallel import forkserver_context, worker_init
 
-    # forkserver: no torch/numba state inherited from the parent; results come back in input order
-    with mp.get_context("forkserver").Pool(min(workers, len(jobs)), maxtasksperchild=8) as pool:
+    # clean one-thread workers (diffplan.parallel); results come back in input order
+    with forkserver_context().Pool(min(workers, len(jobs)), initializer=worker_init, maxtasksperchild=8) as pool:
         yield from pool.imap(_build_job, jobs, chunksize=1)
 
 
