@@ -143,9 +143,11 @@ def _load_or_data_error(load: Any, target: Path) -> None:
     assert peak < MAX_PEAK_BYTES, f"{peak / 2**20:.0f} MB allocated"
 
 
+# no subnormals: some library of the suite sets flush-to-zero, and Hypothesis then refuses to draw them
+_FRACTION = st.floats(0.0, 1.0, exclude_max=True, allow_subnormal=False)
 _BYTE_MUTATION = st.one_of(
-    st.tuples(st.just("truncate"), st.floats(0.0, 1.0)),
-    st.tuples(st.just("flip"), st.lists(st.tuples(st.floats(0.0, 1.0, exclude_max=True), st.integers(1, 255)),
+    st.tuples(st.just("truncate"), st.floats(0.0, 1.0, allow_subnormal=False)),
+    st.tuples(st.just("flip"), st.lists(st.tuples(_FRACTION, st.integers(1, 255)),
                                         min_size=1, max_size=8)),
 )
 _ODD_NUMBERS = st.sampled_from([np.nan, np.inf, -np.inf, 1e308, -1e308, 1e30, -1.0, 0.0, 2.0**62, 1e-300, 7.5])
@@ -205,7 +207,7 @@ def test_fuzz_av2_forecasting_bytes(av2_root: Path, tmp_path: Path, mutation: tu
 
 
 @FUZZ
-@given(column=st.sampled_from(av2.COLUMNS), row=st.floats(0.0, 1.0, exclude_max=True), value=_ODD_NUMBERS)
+@given(column=st.sampled_from(av2.COLUMNS), row=_FRACTION, value=_ODD_NUMBERS)
 def test_fuzz_av2_forecasting_values(av2_root: Path, tmp_path: Path, column: str, row: float, value: float) -> None:
     folder = tmp_path / "mf"
     shutil.copytree(av2_root / "forecasting_0a1e6f0a", folder, dirs_exist_ok=True)
@@ -227,7 +229,7 @@ def test_fuzz_av2_sensor_bytes(av2_root: Path, tmp_path: Path, which: str, mutat
 @given(which=st.sampled_from(["annotations.feather", "city_SE3_egovehicle.feather"]),
        column=st.sampled_from(["timestamp_ns", "qw", "qz", "tx_m", "ty_m", "length_m", "width_m", "track_uuid",
                                "category"]),
-       row=st.floats(0.0, 1.0, exclude_max=True), value=_ODD_NUMBERS)
+       row=_FRACTION, value=_ODD_NUMBERS)
 def test_fuzz_av2_sensor_values(av2_root: Path, tmp_path: Path, which: str, column: str, row: float,
                                 value: float) -> None:
     folder = tmp_path / "log"
@@ -254,7 +256,7 @@ def test_fuzz_sumo_archive_bytes(sumo_log: Path, tmp_path: Path, mutation: tuple
 
 
 @FUZZ
-@given(member=st.integers(0, 100), index=st.floats(0.0, 1.0, exclude_max=True), value=_ODD_NUMBERS,
+@given(member=st.integers(0, 100), index=_FRACTION, value=_ODD_NUMBERS,
        text=st.text(max_size=12))
 def test_fuzz_sumo_archive_values(sumo_log: Path, tmp_path: Path, member: int, index: float, value: float,
                                   text: str) -> None:

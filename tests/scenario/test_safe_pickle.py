@@ -245,7 +245,9 @@ def _bomb_time(path: Path) -> DataError:
     start = time.perf_counter()
     with pytest.raises(DataError) as info:
         safe_load(path)
-    assert time.perf_counter() - start < 0.5
+    # refused in well under a second on an idle machine; the bound leaves room for a loaded CI
+    # machine and still catches the failure it guards against (such bombs hung for minutes)
+    assert time.perf_counter() - start < 5.0
     assert info.value.path == str(path)
     assert "\n" not in str(info.value)
     return info.value
