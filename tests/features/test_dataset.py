@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import shutil
 from dataclasses import fields
 from pathlib import Path
@@ -100,6 +101,24 @@ def test_every_vehicle_subjects_in_two_workers_equal_one_worker(data_dir: Path, 
     assert one.options["augmentation"]["subjects"] == "all"
     with pytest.raises(DataError, match="workers"):
         build_dataset([data_dir], tmp_path / "bad", workers=0)
+
+
+def test_kill_9_leftovers_are_cleared_by_the_next_build(data_dir: Path, tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    pid = int(dead.stdout)  # a process that has exited
+    out = tmp_path / "ds"
+    stale = tmp_path / f".ds.tmp-{pid}-deadbeef"
+    (stale / "chunks").mkdir(parents=True)
+    live = tmp_path / f".ds.tmp-{os.getpid()}-cafe0000"  # this process: a build still running
+    live.mkdir()
+    old = tmp_path / ".ds.old-12345678"
+    old.mkdir()
+    build_dataset([data_dir], out, chunk_size=4)
+    assert not stale.exists() and not old.exists() and live.exists()
+    assert CachedDataset(out, "train").samples
 
 
 def test_skip_bad_leaves_out_a_broken_recording_and_says_so(data_dir: Path, tmp_path: Path) -> None:

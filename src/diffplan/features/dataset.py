@@ -346,6 +346,27 @@ def _per_source_rule_split(samples: Sequence[dict[str, Any]]) -> dict[str, dict[
     return {k: out[k] for k in sorted(out)}
 
 
+def _remove_stale_staging(out: Path) -> None:
+    """Staging folders ``.NAME.tmp-PID-*`` and ``.NAME.old-*`` of builds that were killed (kill -9
+    leaves them behind): removed when their process is gone. A live build's folder is kept."""
+    for stale in out.parent.glob(f".{out.name}.tmp-*-*"):
+        pid = stale.name.removeprefix(f".{out.name}.tmp-").split("-", 1)[0]
+        if pid.isascii() and pid.isdigit() and not _alive(int(pid)):
+            shutil.rmtree(stale, ignore_errors=True)
+    for old in out.parent.glob(f".{out.name}.old-*"):
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 def _replace_dir(tmp: Path, out: Path) -> None:
     """Move the finished ``tmp`` into place as ``out`` (the old cache is removed only after)."""
     if out.exists():
@@ -393,6 +414,7 @@ def build_dataset(paths: Sequence[Path | str], out_dir: Path | str, augment: str
     if log is not None and out.exists():
         log(f"rebuilding {out}: {problem}")
     out.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_staging(out)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
         data = _build_into(tmp, options, aug, cfg, progress, workers, skip_bad)
