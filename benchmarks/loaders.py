@@ -23,6 +23,7 @@ import time
 import tracemalloc
 from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 import pyarrow.feather as feather
@@ -40,11 +41,16 @@ BUSIEST_TAFBW = "k733_2020-09-15"
 class _PermissiveUnpickler(pickle.Unpickler):
     """The C unpickler with ScenarioNet's two container classes as dicts (metadrive is not installed)."""
 
-    def find_class(self, module: str, name: str) -> type:
-        if (module, name) in {("metadrive.scenario.scenario_description", "ScenarioDescription"),
-                              ("collections", "defaultdict")}:
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) == ("metadrive.scenario.scenario_description", "ScenarioDescription"):
             return dict
-        return super().find_class(module, name)  # type: ignore[no-any-return]
+        if (module, name) == ("collections", "defaultdict"):
+            return _plain_dict  # defaultdict(factory): its items follow as SETITEMS
+        return super().find_class(module, name)
+
+
+def _plain_dict(*_: object) -> dict[Any, Any]:
+    return {}
 
 
 def raw_read(fmt: str, rec: Path) -> float:
