@@ -160,7 +160,16 @@ def test_loader_and_chunk_sampler(cache: Path) -> None:
     order = list(ChunkShuffleSampler(train, seed=1))
     assert sorted(order) == list(range(len(train)))
     chunks = [train.chunk_of(i) for i in order]
-    assert sum(a != b for a, b in itertools.pairwise(chunks)) == len(set(chunks)) - 1  # one visit per chunk
+    # windows of 2 chunks (the LRU size): each chunk is read inside one window, never revisited later
+    last_seen = {c: max(k for k, c2 in enumerate(chunks) if c2 == c) for c in set(chunks)}
+    first_seen = {c: chunks.index(c) for c in set(chunks)}
+    spans = sorted((first_seen[c], last_seen[c]) for c in set(chunks))
+    for k in range(0, len(spans), 2):  # chunks of one window overlap each other, not the next window
+        window = spans[k:k + 2]
+        assert all(b[0] > a[1] for a in window for b in spans[k + 2:])
+    unwindowed = list(ChunkShuffleSampler(train, seed=1, window=1))
+    single = [train.chunk_of(i) for i in unwindowed]
+    assert sum(a != b for a, b in itertools.pairwise(single)) == len(set(single)) - 1  # window 1: chunk by chunk
     assert list(ChunkShuffleSampler(train, seed=1)) == order
     batches = list(make_loader(train, batch_size=4, shuffle=True))
     assert all(isinstance(b, PlanningBatch) for b in batches)

@@ -458,7 +458,7 @@ class CachedDataset(Dataset[PlanningFeatures]):
         self.samples = [s for s in json.loads((self.root / INDEX).read_text()) if s["split"] == split]
         self.split = split
         self._chunks: OrderedDict[int, dict[str, NDArray[Any]]] = OrderedDict()
-        self._capacity = max(1, cache_chunks)
+        self.cache_chunks = max(1, cache_chunks)
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -480,7 +480,7 @@ class CachedDataset(Dataset[PlanningFeatures]):
         for a in arrays.values():  # samples are views into the cached chunk: keep them immutable
             a.flags.writeable = False
         self._chunks[k] = arrays
-        if len(self._chunks) > self._capacity:
+        if len(self._chunks) > self.cache_chunks:
             self._chunks.popitem(last=False)
         return arrays
 
@@ -495,11 +495,17 @@ class CachedDataset(Dataset[PlanningFeatures]):
 
 
 class ChunkShuffleSampler(Sampler[int]):
-    """Shuffled order that visits one chunk at a time (random chunk order, random order inside),
-    so a shuffled epoch decodes every chunk once instead of once per sample."""
+    """Shuffled order that decodes every chunk once per epoch yet mixes recordings in a batch.
 
-    def __init__(self, dataset: CachedDataset, seed: int = 0) -> None:
+    A chunk holds up to 256 samples of one recording, often a few sample times of one scene, so
+    shuffling chunk by chunk would fill each batch from one place. Instead the chunks are put in a
+    random order and taken ``window`` at a time (by default the dataset's chunk LRU, so a window
+    stays decoded while it is read); the samples of a window are shuffled together.
+    """
+
+    def __init__(self, dataset: CachedDataset, seed: int = 0, window: int | None = None) -> None:
         self.dataset, self.seed, self.epoch = dataset, seed, 0
+        self.window = max(1, window if window is not None else dataset.cache_chunks)
         groups: dict[int, list[int]] = {}
         for i in range(len(dataset)):
             groups.setdefault(dataset.chunk_of(i), []).append(i)
@@ -511,8 +517,10 @@ class ChunkShuffleSampler(Sampler[int]):
     def __iter__(self) -> Iterator[int]:
         rng = np.random.default_rng([self.seed, self.epoch])
         self.epoch += 1
-        for g in rng.permutation(len(self.groups)):
-            yield from (self.groups[int(g)][int(j)] for j in rng.permutation(len(self.groups[int(g)])))
+        order = rng.permutation(len(self.groups))
+        for start in range(0, len(order), self.window):
+            members = np.concatenate([self.groups[int(g)] for g in order[start:start + self.window]])
+            yield from (int(i) for i in members[rng.permutation(len(members))])
 
 
 def make_loader(dataset: CachedDataset, batch_size: int = 32, shuffle: bool = True, seed: int = 0,
