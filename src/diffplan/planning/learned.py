@@ -10,6 +10,12 @@ refined by the differentiable LM optimizer against the predicted agents (SPEC §
 the unrefined candidate when the solve is not finite or raises the cost, and ``refine_stats``
 counts calls and such fallbacks (``refine=false`` plans without the refinement).
 
+With the option ``post=pdm`` (default ``post=none``) the executed plan is chosen by PLUTO's
+rule-based post-processing (``diffplan.planning.post_pdm``): the top candidates, the reference-free
+one and the refined one are simulated and scored with PDM-Closed's scorer, the best by rule score +
+0.3 × learned probability is driven, and PDM's emergency brake may replace it; ``last_post`` keeps
+the step's decision.
+
 With a semantic source (M3 / M3*: options ``llm=LLM_RUN`` and ``schedule=NAME``) the model also
 gets F_sem from the frozen LLM behind the complexity-aware scheduler: the LLM runs inside the step
 only when the schedule calls it, otherwise the last (possibly stale) feature is reused, exactly as
@@ -43,21 +49,24 @@ from diffplan.sim.datatypes import VehicleParameters
 
 if TYPE_CHECKING:
     from diffplan.model.semantics.scheduler import ScheduledSemantics
+    from diffplan.planning.post_pdm import PDMPostProcessor, PostStep
+
+POST_CHOICES = ("none", "pdm")  #: values of the ``post`` option
 
 
 def subject_to_world(traj: NDArray[np.floating], origin: NDArray[np.floating],
                      vehicle: VehicleParameters) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Box-centre (x, y, θ, v) (T, 4) in the subject frame at ``origin`` = (x_c, y_c, θ_c) ->
-    world rear-axle poses (T, 3) and speeds (T,) (negative speeds clipped to 0: no reversing)."""
+    """Box-centre (x, y, θ, v) (..., T, 4) in the subject frame at ``origin`` = (x_c, y_c, θ_c) ->
+    world rear-axle poses (..., T, 3) and speeds (..., T) (negative speeds clipped to 0: no reversing)."""
     t = np.asarray(traj, dtype=np.float64)
     x0, y0, th0 = (float(v) for v in origin)
     c, s = np.cos(th0), np.sin(th0)
-    cx = x0 + c * t[:, 0] - s * t[:, 1]
-    cy = y0 + s * t[:, 0] + c * t[:, 1]
-    heading = wrap_angle(t[:, 2] + th0)
+    cx = x0 + c * t[..., 0] - s * t[..., 1]
+    cy = y0 + s * t[..., 0] + c * t[..., 1]
+    heading = wrap_angle(t[..., 2] + th0)
     d = vehicle.rear_axle_to_center
     poses = np.stack([cx - d * np.cos(heading), cy - d * np.sin(heading), heading], axis=-1)
-    return poses, np.maximum(t[:, 3], 0.0)
+    return poses, np.maximum(t[..., 3], 0.0)
 
 
 def _option(options: dict[str, Any], key: str, kind: type, default: Any) -> Any:
@@ -74,9 +83,12 @@ class LearnedPlanner(Planner):
     name = "learned"
 
     def __init__(self, model: PlannerModel, device: str = "cpu", threads: int = 1,
-                 semantic: ScheduledSemantics | None = None, refine: bool | None = None) -> None:
+                 semantic: ScheduledSemantics | None = None, refine: bool | None = None,
+                 post: str = "none") -> None:
         """``refine``: None follows the model config, True forces the refinement (with the model's
-        weight network, or an untrained one if the model has none), False turns it off."""
+        weight network, or an untrained one if the model has none), False turns it off. ``post``:
+        ``none`` drives the model's best candidate, ``pdm`` PLUTO's post-processed choice."""
+        self.post = _post(post)
         self.model = model.to(device).eval()
         self.refinement = _refinement(model, refine)
         if self.refinement is not None:
@@ -84,6 +96,9 @@ class LearnedPlanner(Planner):
         self.refine_ms: list[float] = []  # the refinement's time per step (empty without it)
         self.semantic = semantic
         self.semantic_ms: list[float] = []  # F_sem per step: the LLM's time when it is called, else ~0
+        self.post_ms: list[float] = []  # the post-processing's time per step (empty without it)
+        self._post_pdm: PDMPostProcessor | None = None
+        self.last_post: PostStep | None = None  # the last post-processed decision (None: none made)
         self.cfg: PlannerModelConfig = model.cfg
         self.device = device
         if threads > 0:
@@ -104,7 +119,9 @@ class LearnedPlanner(Planner):
         batch 1 a second thread barely helps and stalls whenever the core is shared; 0 keeps the
         process setting), ``llm`` (an LLM run directory from ``diffplan llm train``, required by a
         planner trained with semantic features; ``none`` runs it without them) and ``schedule``
-        (the LLM schedule, default ``adaptive``; see ``diffplan.model.semantics.scheduler``)."""
+        (the LLM schedule, default ``adaptive``; see ``diffplan.model.semantics.scheduler``),
+        ``refine`` (auto, true, false) and ``post`` (none, or pdm: PLUTO's rule-based choice among
+        the candidates, see ``diffplan.planning.post_pdm``)."""
         from diffplan.training.checkpoint import load_weights
 
         opts = dict(options)
@@ -113,9 +130,10 @@ class LearnedPlanner(Planner):
         llm = _option(opts, "llm", str, None)
         schedule = _option(opts, "schedule", str, None)
         refine = _switch(_option(opts, "refine", str, "auto"))
+        post = _post(_option(opts, "post", str, "none"))
         if opts:
             raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
-                                "(known: device, threads, llm, schedule, refine)")
+                                "(known: device, threads, llm, schedule, refine, post)")
         weights, cfg = load_weights(Path(path))
         model = PlannerModel(cfg)
         try:
@@ -133,11 +151,16 @@ class LearnedPlanner(Planner):
             from diffplan.model.semantics.run import scheduled_source
 
             semantic = scheduled_source(llm, schedule or "adaptive", cfg, device)
-        return LearnedPlanner(model, device=device, threads=threads, semantic=semantic, refine=refine)
+        return LearnedPlanner(model, device=device, threads=threads, semantic=semantic, refine=refine, post=post)
 
     def initialize(self, init: PlannerInitialization) -> None:
         self._init = init
         self._remote, self._remote_feature, self.remote_feature_age_s = False, None, None
+        self._post_pdm, self.last_post = None, None
+        if self.post == "pdm":
+            from diffplan.planning.post_pdm import PDMPostProcessor
+
+            self._post_pdm = PDMPostProcessor(init)
         if self.semantic is not None:
             self.semantic.reset()
 
@@ -181,11 +204,29 @@ class LearnedPlanner(Planner):
         self.semantic_ms.append((t2 - t1) * 1e3)
         self.last_output = out
         plan = out.best
+        refined = None
         if self.refinement is not None:
-            plan = self._refine(batch, out)
+            plan = refined = self._refine(batch, out)
             self.refine_ms.append((time.perf_counter() - t3) * 1e3)
+        if self._post_pdm is not None:
+            chosen = self._post_process(inp, out, refined, origin)
+            if chosen is not None:
+                return chosen
         poses, speeds = subject_to_world(plan[0].cpu().numpy(), origin, self._init.vehicle)
         return Trajectory(poses=poses, speeds=speeds)
+
+    def _post_process(self, inp: PlannerInput, out: PlannerOutput, refined: torch.Tensor | None,
+                      origin: NDArray[np.float64]) -> Trajectory | None:
+        """PLUTO's post-processed choice (None: not possible this step, drive the model's best)."""
+        from diffplan.planning.post_pdm import Candidates, candidate_plans
+
+        assert self._post_pdm is not None and self._init is not None
+        t0 = time.perf_counter()
+        plans, index, prob = candidate_plans(out, refined, self._post_pdm.cfg)
+        poses, speeds = subject_to_world(plans, origin, self._init.vehicle)
+        self.last_post = self._post_pdm.select(inp, Candidates(poses, speeds, prob, index))
+        self.post_ms.append((time.perf_counter() - t0) * 1e3)
+        return None if self.last_post is None else self.last_post.trajectory
 
     def _refine(self, batch: PlanningBatch, out: PlannerOutput) -> torch.Tensor:
         """The best candidate refined on the reference line it was decoded from (B, T, 4)."""
@@ -233,6 +274,14 @@ def _switch(text: str) -> bool | None:
     if value in ("false", "off", "0", "no"):
         return False
     raise DiffplanError(f"learned planner option refine={text!r} must be auto, true or false")
+
+
+def _post(text: str) -> str:
+    """The ``post`` option: none or pdm."""
+    value = str(text).strip().lower()
+    if value not in POST_CHOICES:
+        raise DiffplanError(f"learned planner option post={text!r} must be one of {', '.join(POST_CHOICES)}")
+    return value
 
 
 def _refinement(model: PlannerModel, refine: bool | None) -> BatchRefiner | None:

@@ -1,0 +1,192 @@
+"""PLUTO's rule-based post-processing of the learned planner's candidates (``post=pdm``), on our
+PDM-Closed machinery.
+
+Every step (PLUTO's ``pluto_planner.py``, ``trajectory_evaluator.py``, ``pluto_planner.yaml``):
+the top-20 candidates by logit, their logits softmaxed, plus the reference-free trajectory with a
+fixed probability of 0.25 (and, when the refinement is on, the refined best candidate with the best
+candidate's probability); each candidate's first 4 s are tracked from the current ego state with
+PDM's LQR + bicycle and scored by PDM's scorer against PDM's constant-velocity forecast; the
+candidate with the highest ``rule score + 0.3 · probability`` is driven, as its own plan (not its
+simulated rollout). PDM's emergency brake replaces it when it collides at fault soon while the ego
+is slow.
+
+The scorer reads nothing of a proposal but its simulated rollout: progress is the rollout box
+centre's advance along the route centreline (PDM's ``progress_along``), which is also how PLUTO
+measures it (along the route baseline path), so learned candidates need no IDM path of their own.
+Differences from PLUTO kept on purpose: PDM's forecast and scorer (no speed-limit term, PDM's
+direction thresholds, no comfort multiplier) instead of PLUTO's evaluator on the network's
+predictions; PDM's brake rule (2 s, 5 m/s) instead of PLUTO's max(v/2.4 + 0.5, 3) s, 8 m/s.
+Entering a red-light lane scores as an at-fault static collision, as in PLUTO's evaluator: learned
+candidates, unlike PDM's IDM proposals, are not stopped at red lights before scoring.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from diffplan.model.planner_model import INVALID_SCORE, PlannerOutput
+from diffplan.planning.interface import PlannerInitialization, PlannerInput, Trajectory
+from diffplan.planning.pdm.config import PDMConfig, PDMScorerConfig
+from diffplan.planning.pdm.observation import build_observation
+from diffplan.planning.pdm.planner import brake_trajectory, needs_emergency_brake, simulate, start_offroad_tolerance
+from diffplan.planning.pdm.proposals import Proposals, proposal_paths
+from diffplan.planning.pdm.scorer import EgoRollouts, PDMScores, ScoringMap, score_proposals
+from diffplan.planning.route_path import route_candidates, route_centerline
+from diffplan.scenario.datatypes import LightState
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.intp]
+REF_FREE = -1  #: candidate index of the reference-free trajectory
+REFINED = -2  #: candidate index of the refined best candidate
+
+
+@dataclass(frozen=True)
+class PostConfig:
+    """``pluto_planner.yaml``'s post-processing numbers; ``pdm`` gives the rollout horizon
+    (``proposal_steps``, 40 × 0.1 s as PLUTO's ``eval_num_frames``), forecast, scorer and brake."""
+
+    top_k: int = 20  # candidate_max_num
+    ref_free_prob: float = 0.25
+    learned_weight: float = 0.3  # learning_based_score_weight
+    pdm: PDMConfig = field(default_factory=lambda: PDMConfig(scorer=PDMScorerConfig(red_light_is_collision=True)))
+
+    def __post_init__(self) -> None:
+        if self.top_k < 1:
+            raise ValueError(f"top_k {self.top_k} must be >= 1")
+
+
+@dataclass(frozen=True, eq=False)
+class Candidates:
+    """K candidate plans in the world: rear-axle poses (K, T, 3) at dt .. T·dt, speeds (K, T),
+    learned probability (K,), index (K,): the flat query r·M + m, ``REF_FREE`` or ``REFINED``."""
+
+    poses: FloatArray
+    speeds: FloatArray
+    prob: FloatArray
+    index: IntArray
+
+    def __len__(self) -> int:
+        return int(self.poses.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class PostStep:
+    """What one post-processed step saw and decided. ``final`` (K,) = rule score + weight ·
+    learned probability; ``chosen`` the row driven (its plan, or the brake when ``emergency_brake``)."""
+
+    candidates: Candidates
+    rollouts: EgoRollouts
+    scores: PDMScores
+    final: FloatArray
+    chosen: int
+    emergency_brake: bool
+    trajectory: Trajectory
+
+    @property
+    def rule_scores(self) -> FloatArray:
+        return self.scores.total
+
+    @property
+    def chosen_index(self) -> int:
+        """The chosen candidate's model index (flat query, ``REF_FREE`` or ``REFINED``)."""
+        return int(self.candidates.index[self.chosen])
+
+
+def top_candidates(logits: FloatArray, top_k: int, ref_free_prob: float) -> tuple[IntArray, FloatArray]:
+    """PLUTO's ``_trim_candidates``: (index (K,), probability (K,)) of the ``top_k`` highest logits
+    (N,) (padded queries at ``INVALID_SCORE`` left out), softmaxed among themselves, then
+    ``REF_FREE`` with ``ref_free_prob``."""
+    valid = np.flatnonzero(logits > INVALID_SCORE)
+    order = valid[np.argsort(-logits[valid], kind="stable")][:top_k]
+    z = np.exp(logits[order] - (logits[order].max() if len(order) else 0.0))
+    prob = z / z.sum() if len(order) else z
+    return np.append(order, REF_FREE).astype(np.intp), np.append(prob, ref_free_prob)
+
+
+def combine(rule: FloatArray, prob: FloatArray, weight: float) -> FloatArray:
+    """PLUTO's final score: rule score + ``weight`` · learned probability."""
+    return np.asarray(rule + weight * prob, dtype=np.float64)
+
+
+def candidate_plans(out: PlannerOutput, refined: torch.Tensor | None,
+                    cfg: PostConfig) -> tuple[FloatArray, IntArray, FloatArray]:
+    """(plans (K, T, 4) box-centre x, y, θ, v in the subject frame, index (K,), probability (K,)) of
+    sample 0: the top candidates and the reference-free one, then the refined best candidate
+    (B, T, 4) when given, with the probability of the candidate it refined."""
+    t = out.ref_free.shape[1]
+    logits = out.scores[0].reshape(-1).detach().cpu().double().numpy()
+    index, prob = top_candidates(logits, cfg.top_k, cfg.ref_free_prob)
+    queries = out.trajectories[0].reshape(-1, t, 4)[torch.as_tensor(index[:-1], device=out.ref_free.device)]
+    plans = [queries, out.ref_free[0:1]]
+    if refined is not None:
+        best = int(out.best_index[0])
+        index = np.append(index, REFINED).astype(np.intp)
+        prob = np.append(prob, prob[index[:-1] == best][0])
+        plans.append(refined[0:1])
+    return torch.cat(plans).detach().cpu().double().numpy(), index, prob
+
+
+def _learned_proposals(poses: FloatArray) -> Proposals:
+    """Reference poses (K, k + 1, 3) (now first) as PDM proposals. ``simulate`` reads only the
+    poses; the IDM fields mean nothing for a learned plan and are NaN so that nothing uses them."""
+    b, n = poses.shape[:2]
+    nan = np.full((b, n), np.nan)
+    return Proposals(poses=poses, progress=nan, velocity=nan, leader=np.full((b, n, 3), np.nan),
+                     lateral=np.full(b, -1, np.intp), target_velocity=np.full(b, np.nan))
+
+
+def _row(scores: PDMScores, i: int) -> PDMScores:
+    """The score table of row ``i`` alone (so PDM's brake rule reads the chosen candidate)."""
+    return replace(scores, **{f.name: getattr(scores, f.name)[i:i + 1] for f in fields(scores)})
+
+
+class PDMPostProcessor:
+    """Chooses among a step's learned candidates by PDM's rule score plus the learned probability.
+    The route centreline and the scoring map are fixed at the first step (as PDM-Closed does)."""
+
+    def __init__(self, init: PlannerInitialization, cfg: PostConfig = PostConfig()) -> None:
+        self.init, self.cfg = init, cfg
+        self._route_lanes = route_candidates(init.map, init.route)
+        self._smap: ScoringMap | None = None
+        self._collided: frozenset[str] = frozenset()
+        self.skipped = 0  # steps without a route centreline near the ego (the learned choice is driven)
+
+    def _scoring_map(self, pose: FloatArray) -> ScoringMap | None:
+        if self._smap is None:
+            line = route_centerline(self.init.map, self.init.route, pose[:2], float(pose[2]))
+            if line is None or line.length < 1.0:
+                return None
+            path = proposal_paths(line, ())[0]
+            tolerance = max(self.cfg.pdm.scorer.drivable_area_tolerance_m,
+                            start_offroad_tolerance(self.init.map, pose, self.init.vehicle))
+            self._smap = ScoringMap.build(self.init.map, self._route_lanes, path.poses[:, :2], tolerance)
+        return self._smap
+
+    def select(self, inp: PlannerInput, cands: Candidates) -> PostStep | None:
+        """The step's decision, or None (and ``skipped`` counts it) when there is no route
+        centreline to measure progress on."""
+        cfg, vehicle = self.cfg.pdm, self.init.vehicle
+        ego = inp.ego_history
+        pose = np.array([ego.x[-1], ego.y[-1], ego.heading[-1]])
+        smap = self._scoring_map(pose)
+        if smap is None:
+            self.skipped += 1
+            return None
+        red = {lid: self.init.map.lanes[lid].polygon for lid, state in inp.traffic_lights.items()
+               if state == LightState.RED and lid in self._route_lanes}
+        obs = build_observation(inp.agents, pose, vehicle, red, self._collided, cfg)
+        self._collided = obs.collided
+        k = min(cfg.proposal_steps, cands.poses.shape[1])
+        ref = np.concatenate([np.broadcast_to(pose, (len(cands), 1, 3)), cands.poses[:, :k]], axis=1)
+        rollouts = simulate(_learned_proposals(ref), ego, vehicle, cfg.dt)
+        scores = score_proposals(rollouts, obs, smap, vehicle, cfg)
+        final = combine(scores.total, cands.prob, self.cfg.learned_weight)
+        chosen = int(np.argmax(final))
+        brake = needs_emergency_brake(_row(scores, chosen), float(np.hypot(ego.vx[-1], ego.vy[-1])), cfg)
+        traj = (brake_trajectory(ego, vehicle, cfg) if brake
+                else Trajectory(poses=cands.poses[chosen].copy(), speeds=cands.speeds[chosen].copy()))
+        return PostStep(cands, rollouts, scores, final, chosen, brake, traj)
