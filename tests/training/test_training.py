@@ -461,3 +461,41 @@ def test_kill_9_of_the_cli_then_resume_continues_from_the_last_checkpoint(cache:
     result = train("tiny", cache, run, overrides, resume=True, progress=False, callbacks=[cap])
     assert cap.step == step and result.resumed_from == last
     assert result.global_step == 10 and (run / "model.safetensors").is_file()
+
+
+# ----------------------------------------------------------------------------- model selection
+def test_closed_loop_selection_keeps_the_weights_that_drove_best(cache: Path, tmp_path: Path) -> None:
+    from diffplan.evaluation.planners import PlannerSpec
+    from diffplan.evaluation.runner import evaluate_scenario
+    from diffplan.evaluation.scenarios import validation_recordings, validation_scenarios
+    from diffplan.sim.simulator import SimConfig
+
+    # only the validation recording is loaded, and its scenarios are from it alone
+    manifest = json.loads((cache / "manifest.json").read_text())
+    val = manifest["split"]["recordings"]["val"]
+    assert [p.parent.name for _, p in validation_recordings(cache)] == [v.split(":", 1)[1] for v in val]
+    scenarios = validation_scenarios([], cache)
+    assert scenarios and {f"{s.metadata.source}:{s.metadata.recording}" for s in scenarios} <= set(val)
+
+    run = tmp_path / "run"
+    result = train("tiny", cache, run, {**SMALL, "epochs": 2, "warmup_epochs": 0.0, "select_scenarios": 2,
+                                        "select_every": 1}, progress=False)
+    chosen = json.loads((run / "config.json").read_text())["result"]["selection"]
+    history = chosen["history"]
+    assert [p["epoch"] for p in history] == [1, 2] and chosen["num_scenarios"] == 2
+    best = max(history, key=lambda p: p["score"])
+    assert chosen["best"]["score"] == best["score"] and chosen["best"]["step"] == best["step"]
+    assert (run / "last.safetensors").is_file() and not (run / "best.safetensors").exists()
+    # the run's weights are the selected ones: driven again through the public evaluation path they
+    # score what the selection logged (same scenarios, same process, deterministic simulation)
+    picked = [s for s in scenarios if s.id in set(chosen["scenario_ids"])]
+    again = [evaluate_scenario(s, PlannerSpec("learned", str(run / "model.safetensors")), SimConfig())[0].score
+             for s in picked]
+    assert 100 * sum(again) / len(again) == pytest.approx(best["score"], abs=1e-6)
+    weights, _ = load_weights(run / "model.safetensors")
+    last, _ = load_weights(run / "last.safetensors")
+    same = all(torch.equal(weights[k], last[k]) for k in weights)
+    assert same == (best["epoch"] == 2)
+    metrics = (next((run / "logs").glob("version_*")) / "metrics.csv").read_text().splitlines()[0]
+    assert "val/cls" in metrics and "val/ade" in metrics  # the log shows both
+    assert result.global_step > 0

@@ -22,6 +22,7 @@ from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.metrics import CLS_METRICS, ScenarioScore, score_log
 from diffplan.parallel import forkserver_context as _forkserver_context
 from diffplan.parallel import worker_init
+from diffplan.planning.interface import Planner
 from diffplan.scenario.datatypes import DataValidationError, Scenario
 from diffplan.sim.simulator import RunResult, SimConfig, run_scenario
 
@@ -52,9 +53,15 @@ def evaluate_scenario(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> 
     scenario.validate()
     planner = build_planner(spec, scenario)
     try:
-        run = run_scenario(scenario, planner, cfg)
+        return evaluate_planner(scenario, planner, cfg)
     finally:
         planner.close()
+
+
+def evaluate_planner(scenario: Scenario, planner: Planner, cfg: SimConfig) -> tuple[ScenarioResult, RunResult]:
+    """Simulate and score one scenario with a planner built by the caller (e.g. a model being
+    trained); a planner failure scores 0 with its reason. The caller closes the planner."""
+    run = run_scenario(scenario, planner, cfg)
     ms = run.planner_ms
     p50 = float(np.percentile(ms, 50)) if len(ms) else float("nan")
     p99 = float(np.percentile(ms, 99)) if len(ms) else float("nan")

@@ -62,16 +62,56 @@ def round_robin(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
     return picked
 
 
+def validation_recordings(dataset: Path) -> list[tuple[str, Path]]:
+    """(format, path) of the recordings a feature cache sent to validation and drew samples from,
+    read from its manifest (each chunk file is named after its input's index), so that only those
+    recordings need loading."""
+    from diffplan.features.dataset import open_manifest
+
+    manifest = open_manifest(dataset, verify=False)
+    val = set(manifest.split["recordings"].get("val", []))
+    inputs = manifest.options.get("inputs", [])
+    wanted: dict[int, tuple[str, Path]] = {}
+    for chunk in manifest.chunks:
+        if f"{chunk.get('source')}:{chunk.get('recording')}" not in val:
+            continue
+        index = int(Path(str(chunk["file"])).name.split("_", 1)[0])
+        if 0 <= index < len(inputs):
+            wanted[index] = (str(inputs[index]["format"]), Path(inputs[index]["path"]))
+    return [wanted[i] for i in sorted(wanted)]
+
+
 def validation_scenarios(data: Sequence[Path], dataset: Path) -> list[Scenario]:
     """The closed-loop scenarios of a feature cache's validation recordings (its split is by
-    recording, so none of them was seen in training), sorted by id."""
+    recording, so none of them was seen in training), sorted by id. Only the validation recordings
+    are loaded when the cache names them (a cache built by this version); ``data`` otherwise."""
     from diffplan.errors import DiffplanError
     from diffplan.features.dataset import open_manifest
 
     split = open_manifest(dataset, verify=False).split
     val = {tuple(r.split(":", 1)) for r in split["recordings"].get("val", [])}
-    found = [s for s in load_scenarios(list(data), progress=False) if (s.metadata.source, s.metadata.recording) in val]
+    recordings = validation_recordings(dataset)
+    scenarios: list[Scenario] = []
+    if recordings:
+        for fmt, rec in recordings:
+            scenarios += extract_scenarios(get_loader(fmt).load_recording(rec), ExtractionConfig())
+    else:
+        scenarios = load_scenarios(list(data), progress=False)
+    found = [s for s in scenarios if (s.metadata.source, s.metadata.recording) in val]
     if not found:
         raise DiffplanError("no closed-loop scenario (17 s) in the validation recordings "
                             f"({', '.join(sorted(split['recordings'].get('val', []))) or 'none'}); give more data")
     return sorted(found, key=lambda s: s.id)
+
+
+def spread(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
+    """Up to ``limit`` scenarios taken from each source in turn, each source's spread over types
+    (``round_robin``): a small fixed subset that no single source or type fills."""
+    by_source = {src: round_robin([s for s in scenarios if s.metadata.source == src], limit)
+                 for src in sorted({s.metadata.source for s in scenarios})}
+    picked: list[Scenario] = []
+    while len(picked) < min(limit, len(scenarios)):
+        for src in by_source:
+            if by_source[src] and len(picked) < limit:
+                picked.append(by_source[src].pop(0))
+    return picked

@@ -2,15 +2,60 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, RandomSampler, Sampler, SequentialSampler
 
 from diffplan.errors import DataError
 from diffplan.features.batch import PlanningFeatures, collate
+from diffplan.features.perturb import PerturbConfig, perturb_sample
+
+
+class PerturbedDataset(Dataset[Any]):
+    """``base`` with each sample seen from a perturbed current state with probability ``cfg.prob``
+    (``features.perturb``; PlanTF's state perturbation). Item ``(epoch, i)`` (from ``EpochSampler``)
+    draws from a generator seeded by (seed, epoch, i): the same perturbation whatever the number
+    of workers, a new one each epoch; a plain index i counts as epoch 0. A tuple item (features,
+    F_sem) keeps its extra parts."""
+
+    def __init__(self, base: Dataset[Any], cfg: PerturbConfig, seed: int = 0) -> None:
+        self.base, self.cfg, self.seed = base, cfg, seed % 2**32
+
+    def __len__(self) -> int:
+        return len(self.base)  # type: ignore[arg-type]
+
+    def __getitem__(self, key: int | tuple[int, int]) -> Any:
+        epoch, i = key if isinstance(key, tuple) else (0, key)
+        rng = np.random.default_rng([self.seed, int(epoch), int(i)])
+        item = self.base[i]
+        if isinstance(item, tuple):
+            return (perturb_sample(item[0], rng, self.cfg), *item[1:])
+        return perturb_sample(item, rng, self.cfg)
+
+
+class EpochSampler(Sampler[tuple[int, int]]):
+    """The indices of ``inner`` tagged with the epoch: set by Lightning's ``set_epoch`` before each
+    epoch (so a resumed run goes on with its own epoch number), else counted per pass."""
+
+    def __init__(self, inner: Sampler[int]) -> None:
+        self.inner, self.epoch = inner, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+        if callable(getattr(self.inner, "set_epoch", None)):
+            self.inner.set_epoch(epoch)  # type: ignore[attr-defined]
+
+    def __len__(self) -> int:
+        return len(self.inner)  # type: ignore[arg-type]
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        epoch, self.epoch = self.epoch, self.epoch + 1
+        return ((epoch, i) for i in self.inner)
 
 
 class PlanningDataModule(L.LightningDataModule):
@@ -20,11 +65,14 @@ class PlanningDataModule(L.LightningDataModule):
     splits) or explicit ``train_set`` / ``val_set``. An empty validation split disables validation;
     an empty training split is an error. Shuffling is seeded. ``semantic``: each sample also carries
     its cached F_sem (``diffplan llm cache``), batches are ``SemanticBatch`` (planner M3 / M3*).
+    ``perturb``: a probability (PlanTF's other settings) or a ``PerturbConfig``; the training split's
+    samples are then perturbed (``PerturbedDataset``, seeded from ``seed``), validation never.
     """
 
     def __init__(self, data_dir: Path | None = None, batch_size: int = 32, num_workers: int = 0, seed: int = 0,
                  train_set: Dataset[PlanningFeatures] | None = None,
-                 val_set: Dataset[PlanningFeatures] | None = None, semantic: bool = False) -> None:
+                 val_set: Dataset[PlanningFeatures] | None = None, semantic: bool = False,
+                 perturb: float | PerturbConfig = 0.0) -> None:
         super().__init__()
         if data_dir is None and train_set is None:
             raise ValueError("PlanningDataModule needs data_dir or train_set")
@@ -33,6 +81,7 @@ class PlanningDataModule(L.LightningDataModule):
         self.train_set: Dataset[Any] | None = train_set
         self.val_set: Dataset[Any] | None = val_set
         self.semantic = semantic
+        self.perturb = perturb if isinstance(perturb, PerturbConfig) else PerturbConfig(prob=float(perturb))
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is None and self.data_dir is not None:
@@ -46,17 +95,25 @@ class PlanningDataModule(L.LightningDataModule):
                 self.train_set, self.val_set = SemanticDataset(self.train_set), SemanticDataset(self.val_set)
         if self.train_set is None or len(self.train_set) == 0:  # type: ignore[arg-type]
             raise DataError(self.data_dir or "<train_set>", "split", "train", "no training samples")
+        if self.perturb.prob > 0 and not isinstance(self.train_set, PerturbedDataset):
+            self.train_set = PerturbedDataset(self.train_set, self.perturb, self.seed)
 
     def _loader(self, ds: Dataset[Any], shuffle: bool) -> DataLoader[Any]:
         from diffplan.features.dataset import CachedDataset, ChunkShuffleSampler
         from diffplan.model.semantics.cache import SemanticDataset, collate_semantic
 
         gen = torch.Generator().manual_seed(self.seed)
-        base = ds.base if isinstance(ds, SemanticDataset) else ds
+        inner = ds.base if isinstance(ds, PerturbedDataset) else ds
+        base = inner.base if isinstance(inner, SemanticDataset) else inner
         # a cache decodes whole chunks: shuffle chunk by chunk so each is decoded once per epoch
-        sampler = ChunkShuffleSampler(base, self.seed) if shuffle and isinstance(base, CachedDataset) else None
+        sampler: Sampler[Any] | None = ChunkShuffleSampler(base, self.seed) if shuffle and isinstance(
+            base, CachedDataset) else None
+        if isinstance(ds, PerturbedDataset):  # its samples need the epoch: the same order, tagged
+            sized: Any = inner
+            plain = RandomSampler(sized, generator=gen) if shuffle else SequentialSampler(sized)
+            sampler = EpochSampler(sampler or plain)
         return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
-                          generator=gen, collate_fn=collate_semantic if isinstance(ds, SemanticDataset) else collate,
+                          generator=gen, collate_fn=collate_semantic if isinstance(inner, SemanticDataset) else collate,
                           num_workers=self.num_workers,
                           persistent_workers=self.num_workers > 0)
 

@@ -44,17 +44,22 @@ class TrainConfig:
     checkpoint_every: int = 500  # optimizer steps between checkpoints
     val_every_epochs: int = 1
     num_workers: int = 0
+    perturb_prob: float = 0.0  # PlanTF's ego state perturbation of training samples (features.perturb)
     loss_pred: float = 1.0
     loss_imi: float = 1.0
     loss_ref_free: float = 1.0
     loss_cost: float = 1e-2
+    select_scenarios: int = 0  # closed-loop model selection on this many validation scenarios (0: off)
+    select_every: int = 1  # epochs between closed-loop validations (and after the last epoch)
 
     def __post_init__(self) -> None:
         checks = {"lr": self.lr > 0, "epochs": self.epochs >= 1, "batch_size": self.batch_size >= 1,
                   "warmup_epochs": 0 <= self.warmup_epochs <= self.epochs,
                   "checkpoint_every": self.checkpoint_every >= 1,
                   "grad_clip": self.grad_clip > 0, "num_workers": self.num_workers >= 0,
-                  "min_lr_ratio": 0 <= self.min_lr_ratio <= 1, "val_every_epochs": self.val_every_epochs >= 1}
+                  "perturb_prob": 0 <= self.perturb_prob <= 1,
+                  "min_lr_ratio": 0 <= self.min_lr_ratio <= 1, "val_every_epochs": self.val_every_epochs >= 1,
+                  "select_scenarios": self.select_scenarios >= 0, "select_every": self.select_every >= 1}
         for name, ok in checks.items():
             if not ok:
                 raise DataError("TrainConfig", name, getattr(self, name), "out of range")

@@ -1,7 +1,9 @@
 """``train``: one function from a preset and a feature cache to a run directory.
 
     RUN/config.json          preset, model and training config, data location, result summary
-    RUN/model.safetensors    final weights (model config in the file's metadata)
+    RUN/model.safetensors    final weights (model config in the file's metadata); with closed-loop
+                             selection (``select_scenarios`` > 0) the weights that drove best
+    RUN/last.safetensors     with selection: the last weights, when they are not the selected ones
     RUN/checkpoints/*.ckpt   resumable training checkpoints (safetensors + JSON, never pickled)
     RUN/logs/version_N/      Lightning CSV logs (TensorBoard too when it is installed)
 
@@ -41,6 +43,7 @@ from diffplan.training.checkpoint import (
 )
 from diffplan.training.data import PlanningDataModule
 from diffplan.training.module import TRAIN_PRESETS, PlannerModule, TrainConfig, apply_overrides
+from diffplan.training.selection import BEST_FILE, LAST_FILE, ClosedLoopSelection, selection_scenarios
 
 # Lightning warnings that say nothing about this setup (a dataclass batch moved by the module,
 # an empty validation split on purpose, a torch deprecation inside Lightning)
@@ -144,6 +147,19 @@ def _loggers(run: Path) -> list[Logger]:
     return loggers
 
 
+def _selection(cfg: TrainConfig, data_dir: Path | None, run: Path, progress: bool) -> ClosedLoopSelection | None:
+    """The closed-loop model selection of ``select_scenarios`` validation scenarios, if asked for."""
+    if cfg.select_scenarios <= 0:
+        return None
+    if data_dir is None:
+        raise DiffplanError("select_scenarios > 0 needs a feature cache (its validation recordings give the "
+                            "closed-loop scenarios)")
+    scenarios = selection_scenarios(data_dir, cfg.select_scenarios)
+    log = print if progress else (lambda _: None)
+    log(f"closed-loop model selection on {len(scenarios)} validation scenarios every {cfg.select_every} epoch(s)")
+    return ClosedLoopSelection(scenarios, run, cfg.select_every, log=log)
+
+
 def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str, Any] | None = None,
           resume: bool = False, devices: int = 1, accelerator: str = "auto", progress: bool = True,
           datamodule: L.LightningDataModule | None = None, callbacks: list[Callback] | None = None) -> TrainResult:
@@ -153,13 +169,15 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
     run = Path(out_dir)
     record = {"preset": preset, "model": model_cfg.to_dict(), "train": train_cfg.to_dict(),
               "data": str(data_dir) if data_dir is not None else None}
+    selection = _selection(train_cfg, data_dir, run, progress)
     ckpt_cb = ModelCheckpoint(dirpath=str(run / "checkpoints"), filename="{step:08d}",
                               every_n_train_steps=train_cfg.checkpoint_every, save_top_k=1, save_last=False)
     try:
         trainer = L.Trainer(
             accelerator=accelerator, devices=devices, strategy="ddp" if devices > 1 else "auto",
             max_epochs=train_cfg.epochs, max_steps=train_cfg.max_steps, gradient_clip_val=train_cfg.grad_clip,
-            gradient_clip_algorithm="norm", logger=_loggers(run), callbacks=[ckpt_cb, *(callbacks or [])],
+            gradient_clip_algorithm="norm", logger=_loggers(run),
+            callbacks=[ckpt_cb, *([selection] if selection else []), *(callbacks or [])],
             plugins=[SafetensorsCheckpointIO()], enable_progress_bar=progress, enable_model_summary=progress,
             default_root_dir=str(run), log_every_n_steps=10, num_sanity_val_steps=0,
             check_val_every_n_epoch=train_cfg.val_every_epochs)
@@ -169,7 +187,8 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
         _prepare_run_dir(run, record, resume)
     L.seed_everything(train_cfg.seed, workers=True, verbose=False)
     dm = datamodule or PlanningDataModule(data_dir, train_cfg.batch_size, train_cfg.num_workers, train_cfg.seed,
-                                          semantic=model_cfg.semantic_dim > 0)  # M3 / M3*: cached F_sem
+                                          semantic=model_cfg.semantic_dim > 0,  # M3 / M3*: cached F_sem
+                                          perturb=train_cfg.perturb_prob)  # training split only
     module = PlannerModule(model_cfg.to_dict(), train_cfg.to_dict())
     ckpt = latest_checkpoint(run / "checkpoints") if resume else None
     with warnings.catch_warnings():
@@ -179,10 +198,17 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
     weights = run / WEIGHTS_FILE
     if trainer.is_global_zero:
-        save_weights(weights, module.model.state_dict(), model_cfg)
+        chosen = selection.summary() if selection else None
+        if chosen is not None and (run / BEST_FILE).is_file():
+            # the run's weights are the ones that drove best; the last ones are kept beside them
+            save_weights(run / LAST_FILE, module.model.state_dict(), model_cfg)
+            os.replace(run / BEST_FILE, weights)
+        else:
+            save_weights(weights, module.model.state_dict(), model_cfg)
         stored = read_json_object(run / CONFIG_FILE, "config")
         stored["result"] = {"global_step": trainer.global_step, "epochs_done": trainer.current_epoch,
-                            "resumed_from": str(ckpt) if ckpt else None, "metrics": metrics}
+                            "resumed_from": str(ckpt) if ckpt else None, "metrics": metrics,
+                            "selection": chosen}
         write_json_atomic(run / CONFIG_FILE, stored)
     return TrainResult(run_dir=run, weights=weights, global_step=trainer.global_step,
                        epochs_done=trainer.current_epoch, resumed_from=ckpt, metrics=metrics,
