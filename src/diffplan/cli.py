@@ -85,7 +85,7 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
 
 def _train_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the learned planner on a feature cache")
-    p.add_argument("--preset", choices=("tiny", "paper"), default="tiny")
+    p.add_argument("--preset", choices=("tiny", "standard", "paper"), default="tiny")
     p.add_argument("--data", type=Path, required=True, help="feature cache from `diffplan dataset build`")
     p.add_argument("-o", "--output", type=Path, required=True, help="run directory")
     p.add_argument("--epochs", type=int)

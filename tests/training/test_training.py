@@ -92,6 +92,16 @@ def test_overrides_reach_the_right_config_and_reject_unknown_keys() -> None:
         apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"epochs": 2.5})
 
 
+def test_the_standard_profile_is_a_budget_for_the_tiny_network() -> None:
+    """``standard`` = the tiny network, PlanTF's perturbation and closed-loop selection, and thousands
+    of optimizer steps on the full real training split (38,065 samples with ``--subjects all``)."""
+    assert preset("standard") == preset("tiny")
+    std = TRAIN_PRESETS["standard"]
+    assert 0.0 < std.perturb_prob < 1.0 and std.select_scenarios > 0 and std.select_every >= 1
+    steps = std.epochs * (38_065 // std.batch_size)
+    assert 2_000 <= steps <= 10_000 and std.checkpoint_every < steps // std.epochs
+
+
 # ----------------------------------------------------------------------------- checkpoint files
 def _sample_checkpoint() -> dict[str, Any]:
     return {"epoch": 2, "global_step": 7, "state_dict": {"w": torch.randn(3, 4), "n": torch.tensor(5)},

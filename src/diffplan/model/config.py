@@ -207,6 +207,8 @@ PRESETS: dict[str, PlannerModelConfig] = {
     # PLUTO's config/model/pluto_model.yaml sizes
     "paper": PlannerModelConfig(),
 }
+# the ``standard`` training profile trains the tiny network (the profile is a training budget)
+PRESETS["standard"] = PRESETS["tiny"]
 
 
 def preset(name: str) -> PlannerModelConfig:

@@ -89,6 +89,13 @@ class TrainConfig:
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     "tiny": TrainConfig(epochs=10, warmup_epochs=1.0, batch_size=32, checkpoint_every=50),
     "paper": TrainConfig(),
+    # the full real training split (``--subjects all``, interaction augmentation: 38,065 samples) on two
+    # CPU cores in under an hour: benchmarks/training.py measured 86 samples/s (2.7 steps/s at batch 32,
+    # 1 % of the time waiting for data, num_workers=0 faster than 1), so 5 epochs = 5,950 optimizer
+    # steps take ~37 min, plus ~2 min per epoch for validation and closed-loop selection on 12
+    # validation scenarios. PlanTF's state perturbation on half of the training samples.
+    "standard": TrainConfig(epochs=5, warmup_epochs=0.25, batch_size=32, checkpoint_every=250, perturb_prob=0.5,
+                            select_scenarios=12, select_every=1),
 }
 
 
