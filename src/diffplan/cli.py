@@ -73,6 +73,15 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", type=Path, required=True)
     p.set_defaults(func="diffplan.commands.evaluate:evaluate_cmd")
 
+    p = sub.add_parser("compare", help="paired comparison of evaluation runs on the scenarios they share")
+    p.add_argument("runs", type=Path, nargs="+", metavar="RUN",
+                   help="`diffplan evaluate -o` folders or their summary.json; the first is the reference")
+    p.add_argument("--labels", nargs="+", help="a name per run (default: its planner)")
+    p.add_argument("--allow-mixed-modes", action="store_true",
+                   help="compare runs of different closed-loop modes (normally refused)")
+    p.add_argument("-o", "--output", type=Path, help="also write the comparison as JSON")
+    p.set_defaults(func="diffplan.commands.evaluate:compare_cmd")
+
     s = sub.add_parser("split", help="benchmark splits").add_subparsers(dest="split_cmd", required=True)
     p = s.add_parser("hard", help="our Hard20: the lowest PDM-Closed scores per scenario type")
     p.add_argument("--data", type=Path, nargs="+", required=True)

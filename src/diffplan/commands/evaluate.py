@@ -68,3 +68,43 @@ def split_cmd(args: argparse.Namespace) -> int:
     write_split(args.output, ids, rule, [str(p) for p in args.data])
     print(f"wrote {args.output}: {len(ids)} of {len(scenarios)} scenarios")
     return 0
+
+
+def compare_cmd(args: argparse.Namespace) -> int:
+    from rich.table import Table
+
+    from diffplan.evaluation.compare import as_dict, compare, read_run
+
+    runs = [read_run(p) for p in args.runs]
+    labels = list(args.labels or [])
+    if labels and len(labels) != len(runs):
+        raise DiffplanError(f"--labels: {len(labels)} labels for {len(runs)} runs")
+    if labels:
+        from dataclasses import replace
+
+        runs = [replace(r, label=label) for r, label in zip(runs, labels, strict=True)]
+    rows = compare(runs, allow_mixed_modes=args.allow_mixed_modes)
+    ref = rows[0]
+    console = wide_console()
+    table = Table(title=f"paired against {ref.run.name} ({ref.run.mode}, {ref.common.n} scenarios): "
+                        "B - A per scenario, 95 % paired bootstrap CI")
+    for col in ("planner", "mode", "n common", "score [95 % CI]", "reference on them", "difference [95 % CI]",
+                "better / worse / same", ""):
+        table.add_column(col, justify="left" if col in ("planner", "mode", "") else "right")
+    table.add_row(ref.run.name, ref.run.mode, str(ref.common.n), str(ref.common), "-", "-", "-", "reference")
+    for row in rows[1:]:
+        assert row.paired is not None
+        pc = row.paired
+        verdict = ("better" if pc.difference.low > 0 else "worse") if pc.significant else "no significant difference"
+        table.add_row(row.run.name, row.run.mode, str(pc.difference.n), str(row.common), str(row.reference),
+                      str(pc.difference), f"{pc.better} / {pc.worse} / {pc.same}", verdict)
+        if pc.only_a or pc.only_b:
+            console.print(f"{row.run.name}: {len(pc.only_a)} scenarios only in the reference, {len(pc.only_b)} only "
+                          "in this run (left out of the comparison)", markup=False, highlight=False)
+    console.print(table)
+    if args.output:
+        from diffplan.evaluation.report import write_summary
+
+        write_summary(args.output, as_dict(rows))
+        console.print(f"comparison: {args.output}")
+    return 0

@@ -1,0 +1,123 @@
+"""Paired comparison of evaluation runs: is planner B better than planner A on the same scenarios?
+
+Two marginal intervals that overlap do not say that two planners are the same; the paired bootstrap
+of the per-scenario difference (``stats.paired_difference``) does. This module reads the
+``summary.json`` files that ``diffplan evaluate`` writes, checks that they are comparable (the same
+closed-loop mode, scenarios in common) and compares each run with the first one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from diffplan.errors import DataError, DiffplanError
+from diffplan.evaluation.stats import Interval, PairedComparison, bootstrap_mean, paired_difference
+
+
+@dataclass(frozen=True)
+class RunScores:
+    """One evaluation run: who drove, in which mode, and its score per scenario id (in [0, 1])."""
+
+    path: Path
+    planner: str
+    mode: str
+    scores: dict[str, float]
+    label: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.label or self.planner
+
+
+@dataclass(frozen=True)
+class Row:
+    """A run against the reference on the scenarios both ran."""
+
+    run: RunScores
+    common: Interval  # this run's score on the common scenarios
+    reference: Interval  # the reference's score on the same scenarios
+    paired: PairedComparison | None  # None for the reference itself
+
+
+def read_run(path: str | Path) -> RunScores:
+    """The per-scenario scores of an evaluation output folder or its ``summary.json``."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "summary.json"
+    try:
+        raw = json.loads(p.read_text())
+    except FileNotFoundError:
+        raise DataError(p, "file", str(p), "no summary.json here (the output of `diffplan evaluate -o`)") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(p, "file", str(p), f"cannot be read: {e}") from None
+    except json.JSONDecodeError as e:
+        raise DataError(p, "json", f"line {e.lineno}", f"not a JSON summary: {e.msg}") from None
+    if not isinstance(raw, dict):
+        raise DataError(p, "summary", type(raw).__name__, "a summary is a JSON object")
+    for key in ("planner", "mode"):
+        if not isinstance(raw.get(key), str):
+            raise DataError(p, key, raw.get(key), "missing or not a string")
+    rows = raw.get("per_scenario")
+    if not isinstance(rows, list) or not rows:
+        raise DataError(p, "per_scenario", type(rows).__name__, "a non-empty list of per-scenario results")
+    scores: dict[str, float] = {}
+    for i, row in enumerate(rows):
+        sid = row.get("id") if isinstance(row, dict) else None
+        value = row.get("score") if isinstance(row, dict) else None
+        if not isinstance(sid, str) or not sid:
+            raise DataError(p, f"per_scenario[{i}].id", sid, "a scenario id string")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or not 0.0 <= value <= 1.0:
+            raise DataError(p, f"per_scenario[{i}].score", value, "a scenario score in [0, 1]")
+        if sid in scores:
+            raise DataError(p, f"per_scenario[{i}].id", sid, "scenario listed twice")
+        scores[sid] = float(value)
+    return RunScores(p, raw["planner"], raw["mode"], scores)
+
+
+def compare(runs: Sequence[RunScores], allow_mixed_modes: bool = False) -> list[Row]:
+    """Each run against ``runs[0]`` (the reference) on the scenarios the two have in common."""
+    if len(runs) < 2:
+        raise DiffplanError(f"compare: {len(runs)} run given; it needs a reference and at least one more")
+    ref = runs[0]
+    if not allow_mixed_modes:
+        for r in runs[1:]:
+            if r.mode != ref.mode:
+                raise DataError(r.path, "mode", r.mode,
+                                f"the reference {ref.path} ran {ref.mode!r}: scores of different closed-loop "
+                                f"modes are not comparable")
+    rows = [Row(ref, bootstrap_mean(list(ref.scores.values())), bootstrap_mean(list(ref.scores.values())), None)]
+    for r in runs[1:]:
+        common = sorted(set(ref.scores) & set(r.scores))
+        if not common:
+            raise DataError(r.path, "per_scenario", f"{len(r.scores)} ids",
+                            f"no scenario in common with the reference {ref.path}")
+        rows.append(Row(r, bootstrap_mean([r.scores[k] for k in common]),
+                        bootstrap_mean([ref.scores[k] for k in common]), paired_difference(ref.scores, r.scores)))
+    return rows
+
+
+def as_dict(rows: Sequence[Row]) -> dict[str, Any]:
+    ref = rows[0].run
+    out: dict[str, Any] = {"reference": {"path": str(ref.path), "planner": ref.name, "mode": ref.mode,
+                                         "score": rows[0].common.as_dict()},
+                           "ci_method": "paired percentile bootstrap over common scenarios, 10000 resamples, seed 0",
+                           "comparisons": []}
+    for row in rows[1:]:
+        assert row.paired is not None
+        pc = row.paired
+        out["comparisons"].append({
+            "path": str(row.run.path), "planner": row.run.name, "mode": row.run.mode,
+            "num_common": pc.difference.n, "score": row.common.as_dict(), "reference_score": row.reference.as_dict(),
+            "difference": pc.difference.as_dict(), "significant": pc.significant,
+            "better": pc.better, "worse": pc.worse, "same": pc.same,
+            "only_reference": list(pc.only_a), "only_this": list(pc.only_b)})
+    return out
+
+
+__all__ = ["Row", "RunScores", "as_dict", "compare", "read_run"]

@@ -1,0 +1,90 @@
+"""``diffplan compare``: the paired comparison of two evaluation runs, checked by hand and against a
+bootstrap written out here with NumPy, and its refusals of runs that cannot be compared."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffplan.cli import main
+from diffplan.errors import DataError, DiffplanError
+from diffplan.evaluation.compare import compare, read_run
+
+
+def _write(path: Path, planner: str, scores: dict[str, float], mode: str = "nonreactive") -> Path:
+    path.mkdir(parents=True, exist_ok=True)
+    rows = [{"id": k, "type": "following_lane_without_lead", "source": "test", "score": v} for k, v in scores.items()]
+    (path / "summary.json").write_text(json.dumps({"planner": planner, "mode": mode, "per_scenario": rows}))
+    return path
+
+
+A = {"s1": 1.0, "s2": 0.5, "s3": 0.0, "s4": 0.8, "s5": 0.9}
+B = {"s1": 1.0, "s2": 0.9, "s3": 0.6, "s4": 0.7, "s6": 0.2}  # s5 only in A, s6 only in B
+
+
+def test_difference_is_the_paired_mean_on_common_scenarios(tmp_path: Path) -> None:
+    ref = read_run(_write(tmp_path / "a", "idm", A))
+    other = read_run(_write(tmp_path / "b", "pdm-closed", B) / "summary.json")  # a folder or its file
+    rows = compare([ref, other])
+    pc = rows[1].paired
+    assert pc is not None
+    # by hand over s1..s4: (0 + 0.4 + 0.6 - 0.1) / 4 = 0.225
+    assert pc.difference.mean == pytest.approx(22.5) and pc.difference.n == 4
+    assert (pc.better, pc.worse, pc.same) == (2, 1, 1)
+    assert pc.only_a == ("s5",) and pc.only_b == ("s6",)
+    assert rows[1].common.mean == pytest.approx(80.0) and rows[1].reference.mean == pytest.approx(57.5)
+    assert rows[0].common.mean == pytest.approx(64.0) and rows[0].common.n == 5
+    # the interval is the percentile bootstrap of the per-scenario differences, resampled with seed 0
+    diff = np.array([0.0, 0.4, 0.6, -0.1]) * 100
+    means = diff[np.random.default_rng(0).integers(0, 4, size=(10_000, 4))].mean(axis=1)
+    assert (pc.difference.low, pc.difference.high) == pytest.approx(tuple(np.quantile(means, [0.025, 0.975])))
+
+
+def test_different_modes_or_nothing_in_common_are_refused(tmp_path: Path) -> None:
+    ref = read_run(_write(tmp_path / "a", "idm", A))
+    reactive = read_run(_write(tmp_path / "r", "idm", A, mode="reactive"))
+    with pytest.raises(DataError, match="mode='reactive'.*not comparable"):
+        compare([ref, reactive])
+    assert compare([ref, reactive], allow_mixed_modes=True)[1].paired is not None
+    with pytest.raises(DataError, match="no scenario in common"):
+        compare([ref, read_run(_write(tmp_path / "c", "pdm-closed", {"x": 1.0}))])
+    with pytest.raises(DiffplanError, match="at least one more"):
+        compare([ref])
+
+
+@pytest.mark.parametrize(("content", "match"), [
+    (None, "no summary.json"),
+    ("{not json", "not a JSON summary"),
+    ('["a list"]', "a summary is a JSON object"),
+    ('{"planner": "idm", "mode": "nonreactive"}', "per_scenario"),
+    ('{"planner": "idm", "mode": "nonreactive", "per_scenario": [{"id": "s", "score": 1.5}]}',
+     r"per_scenario\[0\].score=1.5"),
+    ('{"planner": "idm", "mode": "nonreactive", "per_scenario": [{"id": "s", "score": NaN}]}', "score=nan"),
+    ('{"planner": "idm", "mode": "nonreactive", "per_scenario": [{"id": "s", "score": 1}, {"id": "s", "score": 0}]}',
+     "listed twice"),
+    ('{"planner": 3, "mode": "nonreactive", "per_scenario": []}', "planner=3"),
+])
+def test_broken_summaries_name_file_field_and_value(tmp_path: Path, content: str | None, match: str) -> None:
+    run = tmp_path / "run"
+    run.mkdir()
+    if content is not None:
+        (run / "summary.json").write_text(content)
+    with pytest.raises(DataError, match=match) as err:
+        read_run(run)
+    assert str(run / "summary.json") in str(err.value)
+
+
+def test_cli_prints_the_table_and_writes_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a, b = _write(tmp_path / "a", "idm", A), _write(tmp_path / "b", "pdm-closed", B)
+    out = tmp_path / "cmp.json"
+    assert main(["compare", str(a), str(b), "--labels", "IDM", "PDM", "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "22.50" in text and "2 / 1 / 1" in text and "PDM" in text
+    saved = json.loads(out.read_text())
+    assert saved["reference"]["planner"] == "IDM" and saved["comparisons"][0]["num_common"] == 4
+    assert saved["comparisons"][0]["difference"]["mean"] == pytest.approx(22.5)
+    assert main(["compare", str(a), str(tmp_path / "missing")]) == 2  # one line, no traceback
+    assert "no summary.json" in capsys.readouterr().err
