@@ -46,7 +46,7 @@ def test_difference_is_the_paired_mean_on_common_scenarios(tmp_path: Path) -> No
 def test_different_modes_or_nothing_in_common_are_refused(tmp_path: Path) -> None:
     ref = read_run(_write(tmp_path / "a", "idm", A))
     reactive = read_run(_write(tmp_path / "r", "idm", A, mode="reactive"))
-    with pytest.raises(DataError, match="mode='reactive'.*not comparable"):
+    with pytest.raises(DataError, match=r"mode='reactive'.*not comparable"):
         compare([ref, reactive])
     assert compare([ref, reactive], allow_mixed_modes=True)[1].paired is not None
     with pytest.raises(DataError, match="no scenario in common"):
