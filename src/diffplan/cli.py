@@ -53,7 +53,8 @@ def _data_parser(sub: argparse._SubParsersAction) -> None:
 def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="closed-loop evaluation with nuPlan's metrics and score")
     p.add_argument("--planner", required=True, choices=PLANNER_NAMES)
-    p.add_argument("--data", type=Path, nargs="+", required=True, help="dataset roots, recordings or files")
+    p.add_argument("--data", type=Path, nargs="+",
+                   help="dataset roots, recordings or files (default with --split: the recordings it names)")
     p.add_argument("--mode", choices=("nonreactive", "reactive"), default="nonreactive")
     p.add_argument("--split", type=Path, help="a split file (e.g. from `diffplan split hard`)")
     p.add_argument("--workers", type=int, default=1, help="> 1 runs scenarios in that many local processes")
@@ -90,6 +91,14 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--format", dest="fmt")
     p.add_argument("-o", "--output", type=Path, required=True)
     p.set_defaults(func="diffplan.commands.evaluate:split_cmd")
+    p = s.add_parser("test", help="the test scenarios of a feature cache's validation recordings")
+    p.add_argument("--dataset", type=Path, required=True, help="feature cache from `diffplan dataset build`")
+    p.add_argument("--max-scenarios", type=int, default=0,
+                   help="at most N, spread over sources and scenario types (default: all)")
+    p.add_argument("--exclude-selection", type=int, default=0, metavar="K",
+                   help="leave out the K scenarios that closed-loop model selection (select_scenarios=K) drove")
+    p.add_argument("-o", "--output", type=Path, required=True)
+    p.set_defaults(func="diffplan.commands.evaluate:test_split_cmd")
 
 
 def _train_parser(sub: argparse._SubParsersAction) -> None:

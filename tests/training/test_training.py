@@ -509,3 +509,27 @@ def test_closed_loop_selection_keeps_the_weights_that_drove_best(cache: Path, tm
     metrics = (next((run / "logs").glob("version_*")) / "metrics.csv").read_text().splitlines()[0]
     assert "val/cls" in metrics and "val/ade" in metrics  # the log shows both
     assert result.global_step > 0
+
+
+def test_split_test_leaves_out_the_selection_scenarios_and_evaluate_finds_its_data(
+        cache: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from diffplan.evaluation.scenarios import spread, validation_scenarios
+    from diffplan.training.selection import selection_scenarios
+
+    val = validation_scenarios([], cache)
+    assert len(val) >= 2
+    split = tmp_path / "test.json"
+    assert main(["split", "test", "--dataset", str(cache), "--exclude-selection", "1", "-o", str(split)]) == 0
+    written = json.loads(split.read_text())
+    held = {s.id for s in selection_scenarios(cache, 1)}
+    assert held == {s.id for s in spread(val, 1)} and len(held) == 1
+    assert set(written["scenario_ids"]) == {s.id for s in val} - held  # disjoint from what selection drove
+    assert written["data"] and all(Path(d).exists() for d in written["data"])
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--planner", "idm", "--split", str(split), "--max-scenarios", "1", "--animate", "0",
+                 "-o", str(out)]) == 0  # no --data: the split names its recordings
+    ran = json.loads((out / "summary.json").read_text())["per_scenario"]
+    assert [r["id"] for r in ran] == written["scenario_ids"][:1]
+    capsys.readouterr()
+    assert main(["evaluate", "--planner", "idm", "-o", str(out)]) == 2
+    assert "give --data" in capsys.readouterr().err

@@ -10,13 +10,17 @@ from diffplan.evaluation.planners import PlannerSpec, parse_options
 from diffplan.evaluation.report import print_tables, summary, wide_console, write_summary
 from diffplan.evaluation.runner import evaluate, evaluate_scenario
 from diffplan.evaluation.scenarios import load_scenarios, per_source
-from diffplan.evaluation.split import hard_split, read_split, write_split
+from diffplan.evaluation.split import hard_split, read_split, split_data, write_split
 from diffplan.sim.simulator import SimConfig
 
 
 def evaluate_cmd(args: argparse.Namespace) -> int:
     console = wide_console()
     ids = read_split(args.split) if args.split else None
+    if not args.data:
+        if not args.split:
+            raise DiffplanError("evaluate: give --data (dataset roots, recordings or files) or --split")
+        args.data = split_data(args.split)
     skipped: list[str] | None = [] if args.skip_bad else None
     scenarios = load_scenarios(args.data, args.fmt, ids=ids, skipped=skipped)
     for why in skipped or []:
@@ -67,6 +71,29 @@ def split_cmd(args: argparse.Namespace) -> int:
             "(ties by id)")
     write_split(args.output, ids, rule, [str(p) for p in args.data])
     print(f"wrote {args.output}: {len(ids)} of {len(scenarios)} scenarios")
+    return 0
+
+
+def test_split_cmd(args: argparse.Namespace) -> int:
+    from diffplan.evaluation.scenarios import spread, validation_recordings, validation_scenarios
+
+    scenarios = validation_scenarios([], args.dataset)
+    held = {s.id for s in spread(scenarios, args.exclude_selection)} if args.exclude_selection else set()
+    pool = [s for s in scenarios if s.id not in held]
+    chosen = spread(pool, args.max_scenarios) if args.max_scenarios else pool
+    if not chosen:
+        raise DiffplanError(f"{args.dataset}: no validation scenario left after excluding {len(held)}")
+    paths = [str(p) for _, p in validation_recordings(args.dataset)]
+    rule = (f"closed-loop scenarios of the validation recordings of {args.dataset}"
+            + (f", without the {len(held)} of closed-loop model selection" if held else "")
+            + (f", at most {args.max_scenarios} spread over sources and types" if args.max_scenarios else ""))
+    write_split(args.output, sorted(s.id for s in chosen), rule, paths)
+    counts: dict[str, int] = {}
+    for s in chosen:
+        counts[s.metadata.source] = counts.get(s.metadata.source, 0) + 1
+    print(f"wrote {args.output}: {len(chosen)} of {len(scenarios)} validation scenarios "
+          f"({', '.join(f'{k} {v}' for k, v in sorted(counts.items()))})")
+    print("evaluate with: --split", args.output, "--data", " ".join(paths) if paths else "<the dataset roots>")
     return 0
 
 

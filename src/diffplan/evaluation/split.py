@@ -49,3 +49,13 @@ def read_split(path: Path) -> list[str]:
     if bad:
         raise DataError(path, "scenario_ids", bad[0], "scenario ids are strings")
     return list(ids)
+
+
+def split_data(path: Path) -> list[Path]:
+    """The recordings a split file was cut from (its ``data`` list), for ``evaluate --split`` alone."""
+    read_split(path)  # the same checks and messages
+    data = json.loads(Path(path).read_text()).get("data")
+    if not isinstance(data, list) or not data or not all(isinstance(d, str) and d for d in data):
+        raise DataError(path, "data", data, "the split names no recordings: give --data")
+    return [Path(d) for d in data]
+
