@@ -4,6 +4,7 @@ cache, and resume after a real kill -9."""
 from __future__ import annotations
 
 import copy
+import csv
 import json
 import os
 import pickle
@@ -507,7 +508,11 @@ def test_closed_loop_selection_keeps_the_weights_that_drove_best(cache: Path, tm
     same = all(torch.equal(weights[k], last[k]) for k in weights)
     assert same == (best["epoch"] == 2)
     metrics = (next((run / "logs").glob("version_*")) / "metrics.csv").read_text().splitlines()[0]
-    assert "val/cls" in metrics and "val/ade" in metrics  # the log shows both
+    header = metrics.split(",")
+    assert "val/closed_loop" in header and "val/ade" in header and "val/cls" in header  # no key shared
+    rows = list(csv.DictReader((next((run / "logs").glob("version_*")) / "metrics.csv").open()))
+    logged = [float(r["val/closed_loop"]) for r in rows if r["val/closed_loop"]]
+    assert logged == pytest.approx([p["score"] for p in history])  # the closed-loop score, not a loss
     assert result.global_step > 0
 
 

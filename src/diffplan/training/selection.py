@@ -4,7 +4,8 @@ The validation loss of an imitation planner says little about how it drives: a m
 its ADE while it learns to leave the road a second after the start. So every ``select_every``
 epochs the model being trained drives a small fixed set of validation scenarios (recordings the
 training split never saw; non-reactive, nuPlan's metrics), the mean score x 100 is logged as
-``val/cls`` beside the validation losses, and the weights with the best ``val/cls`` so far are
+``val/closed_loop`` beside the validation losses (``val/cls`` is the mode-classification loss),
+and the weights with the best ``val/closed_loop`` so far are
 written to ``RUN/best.safetensors``. At the end of training ``train`` makes them the run's
 ``model.safetensors`` (the last weights stay in ``last.safetensors``).
 
@@ -30,6 +31,7 @@ from diffplan.scenario.datatypes import Scenario
 from diffplan.sim.simulator import SimConfig
 
 BEST_FILE = "best.safetensors"
+SELECTION_METRIC = "val/closed_loop"  #: the logged closed-loop score (CLS x 100)
 LAST_FILE = "last.safetensors"
 
 
@@ -92,7 +94,7 @@ class ClosedLoopSelection(Callback):
         value = self.score(model)
         point = SelectionPoint(epoch, trainer.global_step, value, len(self.scenarios), time.perf_counter() - t0)
         self.history.append(point)
-        pl_module.log("val/cls", value, rank_zero_only=True)
+        pl_module.log(SELECTION_METRIC, value, rank_zero_only=True)
         better = self.best is None or value > self.best.score
         if better:
             self.best = point
@@ -107,7 +109,7 @@ class ClosedLoopSelection(Callback):
         """What was selected and the history, for the run's config.json (None if never run)."""
         if self.best is None:
             return None
-        return {"by": "val/cls", "mode": str(self.sim.mode), "num_scenarios": len(self.scenarios),
+        return {"by": SELECTION_METRIC, "mode": str(self.sim.mode), "num_scenarios": len(self.scenarios),
                 "scenario_ids": [s.id for s in self.scenarios], "best": asdict(self.best),
                 "history": [asdict(p) for p in self.history]}
 

@@ -147,7 +147,7 @@ def _loggers(run: Path) -> list[Logger]:
     return loggers
 
 
-def _selection(cfg: TrainConfig, data_dir: Path | None, run: Path, progress: bool) -> ClosedLoopSelection | None:
+def _selection(cfg: TrainConfig, data_dir: Path | None, run: Path) -> ClosedLoopSelection | None:
     """The closed-loop model selection of ``select_scenarios`` validation scenarios, if asked for."""
     if cfg.select_scenarios <= 0:
         return None
@@ -155,7 +155,10 @@ def _selection(cfg: TrainConfig, data_dir: Path | None, run: Path, progress: boo
         raise DiffplanError("select_scenarios > 0 needs a feature cache (its validation recordings give the "
                             "closed-loop scenarios)")
     scenarios = selection_scenarios(data_dir, cfg.select_scenarios)
-    log = print if progress else (lambda _: None)
+
+    def log(message: str) -> None:  # also with --no-progress: a log line, flushed (stdout may be a file)
+        print(message, flush=True)
+
     log(f"closed-loop model selection on {len(scenarios)} validation scenarios every {cfg.select_every} epoch(s)")
     return ClosedLoopSelection(scenarios, run, cfg.select_every, log=log)
 
@@ -169,7 +172,7 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
     run = Path(out_dir)
     record = {"preset": preset, "model": model_cfg.to_dict(), "train": train_cfg.to_dict(),
               "data": str(data_dir) if data_dir is not None else None}
-    selection = _selection(train_cfg, data_dir, run, progress)
+    selection = _selection(train_cfg, data_dir, run)
     ckpt_cb = ModelCheckpoint(dirpath=str(run / "checkpoints"), filename="{step:08d}",
                               every_n_train_steps=train_cfg.checkpoint_every, save_top_k=1, save_last=False)
     try:
