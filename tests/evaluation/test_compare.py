@@ -88,3 +88,15 @@ def test_cli_prints_the_table_and_writes_json(tmp_path: Path, capsys: pytest.Cap
     assert saved["comparisons"][0]["difference"]["mean"] == pytest.approx(22.5)
     assert main(["compare", str(a), str(tmp_path / "missing")]) == 2  # one line, no traceback
     assert "no summary.json" in capsys.readouterr().err
+
+
+def test_a_run_s_interval_is_the_one_evaluate_printed(tmp_path: Path) -> None:
+    from diffplan.evaluation.stats import bootstrap_mean
+
+    ordered = {"z": 0.1, "a": 1.0, "m": 0.4, "b": 0.0, "q": 0.9, "c": 0.7}  # not in id order
+    ref = read_run(_write(tmp_path / "a", "idm", ordered))
+    other = read_run(_write(tmp_path / "b", "pdm-closed", dict(reversed(list(ordered.items())))))
+    rows = compare([ref, other])
+    printed = bootstrap_mean(list(ordered.values()))  # what the summary's score_ci95 holds
+    assert rows[0].common == printed and rows[1].reference == printed
+    assert rows[1].common == bootstrap_mean(list(reversed(list(ordered.values()))))

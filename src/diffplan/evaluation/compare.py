@@ -97,8 +97,12 @@ def compare(runs: Sequence[RunScores], allow_mixed_modes: bool = False) -> list[
         if not common:
             raise DataError(r.path, "per_scenario", f"{len(r.scores)} ids",
                             f"no scenario in common with the reference {ref.path}")
-        rows.append(Row(r, bootstrap_mean([r.scores[k] for k in common]),
-                        bootstrap_mean([ref.scores[k] for k in common]), paired_difference(ref.scores, r.scores)))
+        shared = set(common)
+        # each run's interval in its own scenario order, so that on a full overlap it is the very
+        # interval `diffplan evaluate` printed for it
+        rows.append(Row(r, bootstrap_mean([v for k, v in r.scores.items() if k in shared]),
+                        bootstrap_mean([v for k, v in ref.scores.items() if k in shared]),
+                        paired_difference(ref.scores, r.scores)))
     return rows
 
 
