@@ -94,11 +94,12 @@ def test_overrides_reach_the_right_config_and_reject_unknown_keys() -> None:
 
 
 def test_the_standard_profile_is_a_budget_for_the_tiny_network() -> None:
-    """``standard`` = the tiny network, PlanTF's perturbation and closed-loop selection, and thousands
-    of optimizer steps on the full real training split (38,065 samples with ``--subjects all``)."""
+    """``standard`` = the tiny network, PlanTF's perturbation, and thousands of optimizer steps on the
+    full real training split (38,065 samples with ``--subjects all``); the last weights are the run's
+    (closed-loop selection on a dozen scenarios measured worse, docs/results.md)."""
     assert preset("standard") == preset("tiny")
     std = TRAIN_PRESETS["standard"]
-    assert 0.0 < std.perturb_prob < 1.0 and std.select_scenarios > 0 and std.select_every >= 1
+    assert 0.0 < std.perturb_prob < 1.0 and std.select_scenarios == 0
     steps = std.epochs * (38_065 // std.batch_size)
     assert 2_000 <= steps <= 10_000 and std.checkpoint_every < steps // std.epochs
 

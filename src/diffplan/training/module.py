@@ -93,9 +93,12 @@ TRAIN_PRESETS: dict[str, TrainConfig] = {
     # CPU cores in under an hour: benchmarks/training.py measured 86 samples/s (2.7 steps/s at batch 32,
     # 1 % of the time waiting for data, num_workers=0 faster than 1), so 5 epochs = 5,950 optimizer
     # steps take ~37 min, plus ~2 min per epoch for validation and closed-loop selection on 12
-    # validation scenarios. PlanTF's state perturbation on half of the training samples.
+    # validation scenarios if selection is on. PlanTF's state perturbation on half of the training samples.
+    # Closed-loop selection is off: on 12 scenarios it kept epoch 1 of 5, and on 132 held-out
+    # scenarios the last weights drove 8.6 (NR) / 6.8 (R) points better, paired and significant
+    # (docs/results.md). ``--set select_scenarios=N`` turns it on.
     "standard": TrainConfig(epochs=5, warmup_epochs=0.25, batch_size=32, checkpoint_every=250, perturb_prob=0.5,
-                            select_scenarios=12, select_every=1),
+                            select_scenarios=0),
 }
 
 
