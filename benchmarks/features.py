@@ -27,12 +27,10 @@ Logs are loaded one at a time (the whole data does not fit in memory at once). `
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
 import tempfile
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -42,6 +40,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
+from _memory import peak_memory  # noqa: E402  (benchmarks/, on sys.path as the script's folder)
 from diffplan.features.builder import build_features, features_from_sim  # noqa: E402
 from diffplan.features.dataset import CachedDataset, build_dataset, make_loader  # noqa: E402
 from diffplan.features.snapshot import planner_view, snapshot_from_scenario  # noqa: E402
@@ -128,37 +127,15 @@ def sample_counts(log: Scenario) -> dict[str, int]:
     return counts
 
 
-def tree_rss() -> int:
-    """Resident bytes of this process and all its descendants."""
-    import psutil
-
-    me = psutil.Process()
-    total = 0
-    for p in [me, *me.children(recursive=True)]:
-        with contextlib.suppress(psutil.Error):
-            total += p.memory_info().rss
-    return total
-
-
 def time_full_cache(paths: list[Path], workers: int) -> dict[str, float]:
     """The README's full cache build, timed, with the peak RSS of the process tree."""
-    peak = [0]
-    stop = threading.Event()
-
-    def watch() -> None:
-        while not stop.wait(0.2):
-            peak[0] = max(peak[0], tree_rss())
-
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "full"
-        thread = threading.Thread(target=watch, daemon=True)
-        thread.start()
-        t0 = time.perf_counter()
-        m = build_dataset(paths, out, augment="interaction", radius=50.0, subjects="all", sample_every=20,
-                          workers=workers)
-        wall = time.perf_counter() - t0
-        stop.set()
-        thread.join()
+        with peak_memory(0.2) as peak:
+            t0 = time.perf_counter()
+            m = build_dataset(paths, out, augment="interaction", radius=50.0, subjects="all", sample_every=20,
+                              workers=workers)
+            wall = time.perf_counter() - t0
         mib = sum(f.stat().st_size for f in out.rglob("*") if f.is_file()) / 2**20
         return {"wall_s": wall, "samples": m.num_samples, "train": m.per_split["train"],
                 "samples_per_s": m.num_samples / wall, "peak_rss_mib": peak[0] / 2**20, "cache_mib": mib}

@@ -25,14 +25,11 @@ of the better of the two ``ours`` settings. ``--quick`` (< 1 minute) runs fewer 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
 import sys
 import tempfile
-import threading
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,6 +40,7 @@ sys.path.insert(0, str(REPO / "src"))
 import lightning as L  # noqa: E402
 import torch  # noqa: E402
 
+from _memory import peak_memory  # noqa: E402  (benchmarks/, on sys.path as the script's folder)
 from diffplan.features.batch import collate  # noqa: E402
 from diffplan.features.dataset import CachedDataset, ChunkShuffleSampler, build_dataset  # noqa: E402
 from diffplan.model.config import preset  # noqa: E402
@@ -79,36 +77,6 @@ class Throughput:
     @property
     def data_wait_frac(self) -> float:
         return self.data_wait_s / self.seconds
-
-
-def tree_rss() -> int:
-    """Resident bytes of this process and all its descendants (DataLoader workers included)."""
-    import psutil
-
-    me = psutil.Process()
-    total = 0
-    for p in [me, *me.children(recursive=True)]:
-        with contextlib.suppress(psutil.Error):
-            total += p.memory_info().rss
-    return total
-
-
-@contextlib.contextmanager
-def peak_memory() -> Iterator[list[int]]:
-    """Samples the process tree's RSS every 0.1 s; yields a one-element list holding the peak."""
-    peak, stop = [tree_rss()], threading.Event()
-
-    def watch() -> None:
-        while not stop.wait(0.1):
-            peak[0] = max(peak[0], tree_rss())
-
-    thread = threading.Thread(target=watch, daemon=True)
-    thread.start()
-    try:
-        yield peak
-    finally:
-        stop.set()
-        thread.join()
 
 
 class Stamps(L.Callback):

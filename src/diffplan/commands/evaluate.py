@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from collections import Counter
 from pathlib import Path
 
 from diffplan.errors import DiffplanError
@@ -88,9 +89,7 @@ def test_split_cmd(args: argparse.Namespace) -> int:
             + (f", without the {len(held)} of closed-loop model selection" if held else "")
             + (f", at most {args.max_scenarios} spread over sources and types" if args.max_scenarios else ""))
     write_split(args.output, sorted(s.id for s in chosen), rule, paths)
-    counts: dict[str, int] = {}
-    for s in chosen:
-        counts[s.metadata.source] = counts.get(s.metadata.source, 0) + 1
+    counts = Counter(s.metadata.source for s in chosen)
     print(f"wrote {args.output}: {len(chosen)} of {len(scenarios)} validation scenarios "
           f"({', '.join(f'{k} {v}' for k, v in sorted(counts.items()))})")
     print("evaluate with: --split", args.output, "--data", " ".join(paths) if paths else "<the dataset roots>")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from diffplan.errors import DataError
 from diffplan.evaluation.runner import ScenarioResult
@@ -35,7 +36,8 @@ def write_split(path: Path, ids: Sequence[str], rule: str, data: Sequence[str]) 
     return path
 
 
-def read_split(path: Path) -> list[str]:
+def _read_split_file(path: Path) -> dict[str, Any]:
+    """The checked contents of a split file (its ``scenario_ids`` a list of strings)."""
     try:
         raw = json.loads(Path(path).read_text())
     except FileNotFoundError:
@@ -44,18 +46,19 @@ def read_split(path: Path) -> list[str]:
         raise DataError(path, "json", f"line {e.lineno}", f"not a JSON split file: {e.msg}") from None
     if not isinstance(raw, dict) or not isinstance(raw.get("scenario_ids"), list):
         raise DataError(path, "scenario_ids", type(raw).__name__, "a split file holds a list 'scenario_ids'")
-    ids = raw["scenario_ids"]
-    bad = [i for i in ids if not isinstance(i, str)]
+    bad = [i for i in raw["scenario_ids"] if not isinstance(i, str)]
     if bad:
         raise DataError(path, "scenario_ids", bad[0], "scenario ids are strings")
-    return list(ids)
+    return raw
+
+
+def read_split(path: Path) -> list[str]:
+    return list(_read_split_file(path)["scenario_ids"])
 
 
 def split_data(path: Path) -> list[Path]:
     """The recordings a split file was cut from (its ``data`` list), for ``evaluate --split`` alone."""
-    read_split(path)  # the same checks and messages
-    data = json.loads(Path(path).read_text()).get("data")
+    data = _read_split_file(path).get("data")
     if not isinstance(data, list) or not data or not all(isinstance(d, str) and d for d in data):
         raise DataError(path, "data", data, "the split names no recordings: give --data")
     return [Path(d) for d in data]
-
