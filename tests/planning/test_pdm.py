@@ -40,6 +40,7 @@ from diffplan.planning.pdm.scorer import (
     convex_overlap,
     driving_direction,
     ego_areas,
+    past_route_end,
     rects_overlap,
     score_proposals,
 )
@@ -244,6 +245,30 @@ def test_leaving_the_drivable_area_beyond_the_tolerance() -> None:
     tolerant = PDMConfig(scorer=PDMScorerConfig(drivable_area_tolerance_m=0.3))
     s = score_proposals(roll, observe([]), scoring_map(tolerance=0.3), VEH, tolerant)
     np.testing.assert_array_equal(s.drivable_area, [1.0, 1.0, 0.0])
+
+
+def test_an_open_route_end_leaves_the_cut_map_unjudged() -> None:
+    # the road (and the route centreline) ends at x = 400; rear axle at 370: at 10 m/s the front
+    # bumper passes the end at t = (400 - 374.049) / 10 = 2.6 s, at 5 m/s it stays on the road
+    roll = straight(np.stack([np.full(41, 10.0), np.full(41, 5.0)]), x0=370.0)
+    pdm = score_proposals(roll, observe([]), scoring_map(), VEH, CFG)
+    np.testing.assert_array_equal(pdm.drivable_area, [0.0, 1.0])  # PDM: past the end is off-road
+    assert pdm.best == 1
+    opened = PDMConfig(scorer=PDMScorerConfig(open_route_end_width_m=4.0))
+    s = score_proposals(roll, observe([]), scoring_map(), VEH, opened)
+    np.testing.assert_array_equal(s.drivable_area, [1.0, 1.0])
+    np.testing.assert_array_equal(s.driving_direction, [1.0, 1.0])
+    assert s.best == 0  # it reaches the end first (progress is clamped there)
+    # off to the side of the cut stays off-road: in the left lane (y = 3.5) the box reaches 4.65 m
+    # from the tangent line, beyond a width of 4 m but not of 5 m
+    side = straight(np.full((1, 41), 10.0), y=3.5, x0=370.0)
+    assert score_proposals(side, observe([]), scoring_map(), VEH, opened).drivable_area[0] == 0.0
+    wide = PDMConfig(scorer=PDMScorerConfig(open_route_end_width_m=5.0))
+    assert score_proposals(side, observe([]), scoring_map(), VEH, wide).drivable_area[0] == 1.0
+    np.testing.assert_array_equal(past_route_end(np.array([[399.0, 0.0], [401.0, 3.9], [401.0, -4.1]]),
+                                                 scoring_map().centerline, 4.0), [False, True, False])
+    with pytest.raises(ValueError, match="open_route_end_width_m"):
+        PDMScorerConfig(open_route_end_width_m=0.0)
 
 
 def test_progress_is_normalised_by_the_best_surviving_proposal() -> None:

@@ -582,6 +582,11 @@ def test_start_samples_are_standing_subjects_that_drive_off_and_repeat_per_epoch
         expected.append(bool(f.ego_state[3] < START_MAX_SPEED_MPS and max(moved, default=0.0) >= START_MIN_TRAVEL_M))
     assert starts.tolist() == expected
     assert np.array_equal(ds.field("ego_state"), np.stack([ds[i].ego_state for i in range(len(ds))]))
+    both = ds.fields(("ego_future", "ego_future_valid"))
+    assert np.array_equal(both["ego_future"], np.stack([ds[i].ego_future for i in range(len(ds))]))
+    assert np.array_equal(both["ego_future_valid"], np.stack([ds[i].ego_future_valid for i in range(len(ds))]))
+    with pytest.raises(DataError, match="not a feature"):
+        ds.fields(("ego_state", "no_such_feature"))
     # SUMO queues at lights: some samples start, most do not
     repeats = np.where(starts, 3, 1)
     sampler = ChunkShuffleSampler(ds, seed=0, repeats=repeats)

@@ -495,19 +495,27 @@ class CachedDataset(Dataset[PlanningFeatures]):
 
     def field(self, name: str) -> NDArray[Any]:
         """One feature of every sample of the split, stacked (N, ...), each chunk decoded once."""
-        if name not in _FIELDS:
-            raise DataError(self.root, "field", name, f"not a feature; known: {', '.join(_FIELDS)}")
+        return self.fields((name,))[name]
+
+    def fields(self, names: Sequence[str]) -> dict[str, NDArray[Any]]:
+        """The named features of every sample of the split, each stacked (N, ...), in one pass over
+        the chunks (each decoded once)."""
+        for name in names:
+            if name not in _FIELDS:
+                raise DataError(self.root, "field", name, f"not a feature; known: {', '.join(_FIELDS)}")
         rows: dict[int, list[tuple[int, int]]] = {}
         for i, s in enumerate(self.samples):
             rows.setdefault(int(s["chunk"]), []).append((i, int(s["row"])))
-        out: NDArray[Any] | None = None
+        out: dict[str, NDArray[Any]] = {}
         for k, members in rows.items():
-            column = self._chunk(k)[name]
-            if out is None:
-                out = np.empty((len(self.samples), *column.shape[1:]), dtype=column.dtype)
+            chunk = self._chunk(k)
             idx = np.array(members)
-            out[idx[:, 0]] = column[idx[:, 1]]
-        return out if out is not None else np.empty((0,))
+            for name in names:
+                column = chunk[name]
+                if name not in out:
+                    out[name] = np.empty((len(self.samples), *column.shape[1:]), dtype=column.dtype)
+                out[name][idx[:, 0]] = column[idx[:, 1]]
+        return {name: out.get(name, np.empty((0,))) for name in names}
 
 
 class ChunkShuffleSampler(Sampler[int]):

@@ -17,7 +17,11 @@ Differences from PLUTO kept on purpose: PDM's forecast and scorer (no speed-limi
 direction thresholds, no comfort multiplier) instead of PLUTO's evaluator on the network's
 predictions; PDM's brake rule (2 s, 5 m/s) instead of PLUTO's max(v/2.4 + 0.5, 3) s, 8 m/s.
 Entering a red-light lane scores as an at-fault static collision, as in PLUTO's evaluator: learned
-candidates, unlike PDM's IDM proposals, are not stopped at red lights before scoring.
+candidates, unlike PDM's IDM proposals, are not stopped at red lights before scoring. Past the end
+of the route centreline, where the scenario's map is cut, a candidate is not judged off the road
+(``PDMScorerConfig.open_route_end_width_m``): otherwise, in the last seconds of a highD window,
+every candidate that keeps its speed leaves the cut map within the 4 s rollout and the only
+survivors are hard brakes.
 """
 
 from __future__ import annotations
@@ -42,6 +46,9 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 REF_FREE = -1  #: candidate index of the reference-free trajectory
 REFINED = -2  #: candidate index of the refined best candidate
+#: past the route centreline's end (where the scenario's map is cut) a candidate is not judged off
+#: the road within this distance of the end's tangent line: two lanes either side of the route lane
+OPEN_ROUTE_END_WIDTH_M = 8.0
 
 
 @dataclass(frozen=True)
@@ -52,7 +59,8 @@ class PostConfig:
     top_k: int = 20  # candidate_max_num
     ref_free_prob: float = 0.25
     learned_weight: float = 0.3  # learning_based_score_weight
-    pdm: PDMConfig = field(default_factory=lambda: PDMConfig(scorer=PDMScorerConfig(red_light_is_collision=True)))
+    pdm: PDMConfig = field(default_factory=lambda: PDMConfig(
+        scorer=PDMScorerConfig(red_light_is_collision=True, open_route_end_width_m=OPEN_ROUTE_END_WIDTH_M)))
 
     def __post_init__(self) -> None:
         if self.top_k < 1:

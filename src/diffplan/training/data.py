@@ -70,7 +70,8 @@ def start_samples(dataset: Any) -> NDArray[np.bool_]:
     """(N,) the cache split's start samples: standing now, driving off within the horizon. Most
     standing samples stay standing for all 8 s (queues, parked cars: 1-17 % of the standing
     samples of the full real cache move 5 m), which teaches a planner to stay put at a green light."""
-    state, future, valid = dataset.field("ego_state"), dataset.field("ego_future"), dataset.field("ego_future_valid")
+    cols = dataset.fields(("ego_state", "ego_future", "ego_future_valid"))
+    state, future, valid = cols["ego_state"], cols["ego_future"], cols["ego_future_valid"]
     travel = np.where(valid, np.hypot(future[..., 0], future[..., 1]), 0.0).max(axis=1)
     return np.asarray((state[:, 3] < START_MAX_SPEED_MPS) & (travel >= START_MIN_TRAVEL_M))
 

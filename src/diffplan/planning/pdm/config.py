@@ -27,6 +27,17 @@ class PDMScorerConfig:
     red_light_is_collision: bool = False
     # PDM marks a pose off-road when any corner lies outside every drivable polygon (no margin).
     drivable_area_tolerance_m: float = 0.0
+    # Where the route centreline ends, the scenario's map is cut (highD, exiD and SinD windows; on
+    # nuPlan the route runs past every horizon). None scores what lies past the end as PDM does: off
+    # the road. A width w > 0 leaves points past the end's normal, at most w from the end's tangent
+    # line, unjudged: neither off-road nor off the route. PDM-Closed keeps None (its IDM proposals
+    # stop at the path end anyway); ``post=pdm`` uses it, because learned candidates do not stop
+    # there and would all score 0 in the last seconds before the cut.
+    open_route_end_width_m: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.open_route_end_width_m is not None and not self.open_route_end_width_m > 0:
+            raise ValueError(f"open_route_end_width_m {self.open_route_end_width_m} must be > 0 (or None)")
 
 
 @dataclass(frozen=True)

@@ -163,8 +163,22 @@ def _first_contacts(hits: BoolArray) -> tuple[NDArray[np.intp], NDArray[np.intp]
     return b, np.argmax(hits, axis=1)[b, o], o
 
 
-def ego_areas(corners: FloatArray, smap: ScoringMap) -> EgoAreas:
-    """Where each ego box (B, T, 4, 2) is, from one lane lookup of its corners and centre."""
+def past_route_end(xy: FloatArray, centerline: ProposalPath, width: float) -> BoolArray:
+    """Whether each point (N, 2) lies beyond the normal through the centreline's last point, at
+    most ``width`` from the tangent line there (the stretch a cut map says nothing about)."""
+    end = centerline.poses[-1, :2]
+    d = centerline.poses[-1, :2] - centerline.poses[-2, :2]
+    tangent = d / max(float(np.hypot(d[0], d[1])), 1e-12)
+    rel = xy - end
+    along = rel @ tangent
+    across = np.abs(rel[:, 0] * tangent[1] - rel[:, 1] * tangent[0])
+    return np.asarray((along > 0.0) & (across <= width))
+
+
+def ego_areas(corners: FloatArray, smap: ScoringMap, open_end_width: float | None = None) -> EgoAreas:
+    """Where each ego box (B, T, 4, 2) is, from one lane lookup of its corners and centre. With
+    ``open_end_width``, points past the route centreline's end (``past_route_end``) count as on
+    the drivable surface and on the route."""
     bsz, t = corners.shape[:2]
     pts = np.concatenate([corners, corners.mean(axis=2)[:, :, None]], axis=2).reshape(-1, 2)  # 5 per pose
     pt, lane = smap.lanes_at(pts)
@@ -179,6 +193,9 @@ def ego_areas(corners: FloatArray, smap: ScoringMap) -> EgoAreas:
     on_route[pose[center_hit][smap.on_route[lane[center_hit]]]] = True
     flat = corners.reshape(-1, 2)
     inside = np.asarray(shapely.intersects_xy(smap.drivable, flat[:, 0], flat[:, 1]), dtype=bool)
+    if open_end_width is not None and len(smap.centerline.s) > 1:
+        inside |= past_route_end(flat, smap.centerline, open_end_width)
+        on_route |= past_route_end(pts[4::5], smap.centerline, open_end_width)
     return EgoAreas(multiple_lanes=((lanes_touched > 1) & ~one_lane_holds_all).reshape(bsz, t),
                     non_drivable=~np.all(inside.reshape(bsz, t, 4), axis=-1), oncoming=~on_route.reshape(bsz, t))
 
@@ -370,7 +387,7 @@ def score_proposals(roll: EgoRollouts, obs: PDMObservation, smap: ScoringMap, ve
     """Score B simulated proposals against the forecast."""
     sc = cfg.scorer
     corners = ego_box(roll.x, roll.y, roll.heading, vehicle)  # (B, T, 4, 2)
-    areas = ego_areas(corners, smap)
+    areas = ego_areas(corners, smap, sc.open_route_end_width_m)
     no_collision, collision_step = at_fault_collisions(roll, corners, areas, obs, sc)
     drivable = np.where(areas.non_drivable.any(axis=1), 0.0, 1.0)
     centers = corners.mean(axis=2)
