@@ -13,12 +13,14 @@ from diffplan.features.batch import PlanningBatch, collate
 from diffplan.geometry import project_to_polyline
 from diffplan.model.config import preset
 from diffplan.model.losses import (
+    LossWeights,
     Refinement,
     compute_losses,
     prediction_loss,
     project_onto_lines,
     select_targets,
     trajectory_loss,
+    velocity_loss,
 )
 from diffplan.model.planner_model import PlannerModel, PlannerOutput
 from tests.model.synthetic import random_features
@@ -123,6 +125,45 @@ def test_trajectory_loss_by_hand() -> None:
     traj[:, 40:] = 1e6
     valid[:, 40:] = False
     assert float(trajectory_loss(traj, target, valid)) == pytest.approx(0.125 + 0.005 + 2.5, rel=1e-5)
+
+
+def test_velocity_loss_by_hand_prices_jitter_the_position_loss_hardly_sees() -> None:
+    t = torch.arange(1, 81, dtype=torch.float32) * 0.1
+    target = torch.zeros(1, 80, 4)
+    target[0, :, 0] = 1.0 * t  # 1 m/s along x
+    valid = torch.ones(1, 80, dtype=torch.bool)
+    assert float(velocity_loss(target, target, valid)) == 0.0
+    # the first point 0.1 m too far: 2 m/s then 0 m/s against 1 m/s, SmoothL1(±1) = 0.5 each
+    jump = target.clone()
+    jump[0, 0, 0] += 0.1
+    assert float(velocity_loss(jump, target, valid)) == pytest.approx((0.5 + 0.5) / 80, rel=1e-5)
+    # ±0.1 m of alternating jitter on every point: 2 m/s steps (SmoothL1(2) = 1.5) but a position
+    # error of SmoothL1(0.1) = 0.005 per step
+    jitter = target.clone()
+    jitter[0, :, 0] += 0.1 * (-1.0) ** torch.arange(80)
+    assert float(trajectory_loss(jitter, target, valid)) == pytest.approx(0.005, rel=1e-4)
+    first = 0.5 * 1.0 ** 2  # step 1: 0.2 m in 0.1 s, 1 m/s too fast
+    assert float(velocity_loss(jitter, target, valid)) == pytest.approx((first + 79 * 1.5) / 80, rel=1e-5)
+    # a step that is not real removes both pairs it belongs to
+    valid[0, 10] = False
+    jump = target.clone()
+    jump[0, 10, 0] = 1e6
+    assert float(velocity_loss(jump, target, valid)) == 0.0
+
+
+def test_velocity_term_enters_the_total_only_with_its_weight() -> None:
+    model, batch = _model_and_batch()
+    model.eval()
+    with torch.no_grad():
+        out = model(batch)
+        plain = compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length)
+        weighted = compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length, LossWeights(velocity=2.0))
+    assert plain.velocity is None and "velocity" not in plain.scalars()
+    tg = weighted.targets
+    by_hand = velocity_loss(out.trajectories[torch.arange(4), tg.line, tg.mode], batch.ego_future,
+                            batch.ego_future_valid)
+    assert weighted.velocity is not None and float(weighted.velocity) == pytest.approx(float(by_hand), rel=1e-6)
+    assert float(weighted.total) == pytest.approx(float(plain.total) + 2.0 * float(by_hand), rel=1e-5)
 
 
 def _model_and_batch(n: int = 4, seed: int = 0) -> tuple[PlannerModel, PlanningBatch]:

@@ -30,6 +30,7 @@ from torch import Tensor
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.diffusion_planner import DiffusionOutput
 from diffplan.model.planner_model import PlannerOutput
+from diffplan.scenario.datatypes import DT
 
 
 @dataclass(frozen=True, eq=False)
@@ -59,12 +60,14 @@ RefineHook = Callable[[Tensor, PlannerOutput, PlanningBatch], Refinement]
 
 @dataclass(frozen=True)
 class LossWeights:
-    """λ of L = λ_pred L_pred + λ_imi (L_plan + L_cls) + λ_ref_free L_ref_free + λ_cost L_cost (SPEC §8)."""
+    """λ of L = λ_pred L_pred + λ_imi (L_plan + L_cls) + λ_ref_free L_ref_free + λ_cost L_cost (SPEC §8)
+    + λ_velocity L_velocity (``velocity_loss``; not in the paper, 0 leaves it out)."""
 
     pred: float = 1.0
     imi: float = 1.0
     ref_free: float = 1.0
     cost: float = 1e-2
+    velocity: float = 0.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,10 +81,12 @@ class LossOutput:
     ref_free: Tensor
     cost: Tensor
     targets: Targets
+    velocity: Tensor | None = None  # computed only when its weight is not 0
 
     def scalars(self) -> dict[str, float]:
-        return {name: float(getattr(self, name).detach()) for name in ("total", "plan", "cls", "pred", "ref_free",
-                                                                        "cost")}
+        names = ("total", "plan", "cls", "pred", "ref_free", "cost") + (("velocity",) if self.velocity is not None
+                                                                        else ())
+        return {name: float(getattr(self, name).detach()) for name in names}
 
 
 def project_onto_lines(point: Tensor, lines: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -161,6 +166,27 @@ def trajectory_loss(traj: Tensor, target: Tensor, valid: Tensor) -> Tensor:
     return (per_step * w).sum() / w.sum().clamp(min=1.0)
 
 
+def velocity_loss(traj: Tensor, target: Tensor, valid: Tensor, dt: float = DT) -> Tensor:
+    """SmoothL1 of the velocity the positions imply, (p_t − p_{t−1}) / dt with p_0 = 0 (the
+    subject's current centre), against the expert's, summed over (x, y), averaged over the steps
+    whose two ends are real.
+
+    ``trajectory_loss`` weighs a position error of 0.1 m the same at every step, and in its
+    quadratic range hardly at all; but a plan whose first points jitter by 0.1 m per 0.1 s tells
+    nuPlan's tracker, which reads speed from the poses alone, ±1 m/s. At walking speed that
+    swamps the plan: the ego creeps where the plan says to drive off. This term prices the
+    jitter in m/s. traj, target (..., T, ≥2); valid (..., T).
+    """
+    zero = traj.new_zeros((*traj.shape[:-2], 1, 2))
+    step = torch.diff(torch.cat([zero, traj[..., 0:2]], dim=-2), dim=-2) / dt
+    expert = torch.diff(torch.cat([zero, target[..., 0:2]], dim=-2), dim=-2) / dt
+    both = valid.clone()
+    both[..., 1:] &= valid[..., :-1]
+    per_step = F.smooth_l1_loss(step - expert, torch.zeros_like(step), reduction="none").sum(-1)
+    w = both.to(per_step.dtype)
+    return (per_step * w).sum() / w.sum().clamp(min=1.0)
+
+
 def prediction_loss(pred: Tensor, batch: PlanningBatch) -> Tensor:
     """SmoothL1 over (x, y, wrapped θ) of the agent futures (B, A, T, 3), masked by validity."""
     target = batch.agent_future
@@ -223,4 +249,9 @@ def compute_losses(out: PlannerOutput, batch: PlanningBatch, num_modes: int, ref
     ref_free = trajectory_loss(out.ref_free, batch.ego_future, fut_valid) if anchored else zero
     pred = prediction_loss(out.prediction, batch)
     total = weights.pred * pred + weights.imi * (plan + cls) + weights.ref_free * ref_free + weights.cost * cost
-    return LossOutput(total=total, plan=plan, cls=cls, pred=pred, ref_free=ref_free, cost=cost, targets=targets)
+    velocity = None
+    if weights.velocity != 0.0:  # on the trajectory L_plan scores (the executed one, refined or not)
+        velocity = velocity_loss(chosen[has], batch.ego_future[has], fut_valid[has]) if bool(has.any()) else zero
+        total = total + weights.velocity * velocity
+    return LossOutput(total=total, plan=plan, cls=cls, pred=pred, ref_free=ref_free, cost=cost, targets=targets,
+                      velocity=velocity)

@@ -50,6 +50,7 @@ class TrainConfig:
     loss_imi: float = 1.0
     loss_ref_free: float = 1.0
     loss_cost: float = 1e-2
+    loss_velocity: float = 0.0  # λ of model.losses.velocity_loss (0: off, as in the paper)
     select_scenarios: int = 0  # closed-loop model selection on this many validation scenarios (0: off)
     select_every: int = 1  # epochs between closed-loop validations (and after the last epoch)
 
@@ -59,7 +60,8 @@ class TrainConfig:
                   "checkpoint_every": self.checkpoint_every >= 1,
                   "grad_clip": self.grad_clip > 0, "num_workers": self.num_workers >= 0,
                   "perturb_prob": 0 <= self.perturb_prob <= 1, "start_repeats": 1 <= self.start_repeats <= 100,
-                  "min_lr_ratio": 0 <= self.min_lr_ratio <= 1, "val_every_epochs": self.val_every_epochs >= 1,
+                  "min_lr_ratio": 0 <= self.min_lr_ratio <= 1, "loss_velocity": self.loss_velocity >= 0,
+                  "val_every_epochs": self.val_every_epochs >= 1,
                   "select_scenarios": self.select_scenarios >= 0, "select_every": self.select_every >= 1}
         for name, ok in checks.items():
             if not ok:
@@ -67,7 +69,8 @@ class TrainConfig:
 
     @property
     def loss_weights(self) -> LossWeights:
-        return LossWeights(pred=self.loss_pred, imi=self.loss_imi, ref_free=self.loss_ref_free, cost=self.loss_cost)
+        return LossWeights(pred=self.loss_pred, imi=self.loss_imi, ref_free=self.loss_ref_free, cost=self.loss_cost,
+                           velocity=self.loss_velocity)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
