@@ -103,6 +103,8 @@ def test_bad_checkpoints_and_options_give_clear_errors(run_dir: Path, tmp_path: 
         LearnedPlanner.from_checkpoint(str(run_dir), colour="red")
     with pytest.raises(DiffplanError, match="threads='many'"):
         LearnedPlanner.from_checkpoint(str(run_dir), threads="many")
+    with pytest.raises(DiffplanError, match="refine_speed_form='fast': one of paper, one_sided, route"):
+        LearnedPlanner.from_checkpoint(str(run_dir), refine="true", refine_speed_form="fast")
     bad = tmp_path / "bad"
     bad.mkdir()
     other = dataclasses.replace(CFG, dim=64)
@@ -116,6 +118,16 @@ def test_bad_checkpoints_and_options_give_clear_errors(run_dir: Path, tmp_path: 
     with pytest.raises(DiffplanError, match="needs --checkpoint"):
         build_planner(PlannerSpec("learned"), road_scenario([(0.0, 0.0, 0.0, 5.0)]))
     assert PlannerModelConfig.from_json(CFG.to_json()) == CFG
+
+
+def test_the_refinements_speed_form_can_be_chosen_at_inference(run_dir: Path) -> None:
+    default = LearnedPlanner.from_checkpoint(str(run_dir), refine="true")
+    assert default.refinement is not None and default.refinement.refiner.residual_config.speed_form == "paper"
+    route = LearnedPlanner.from_checkpoint(str(run_dir), refine="true", refine_speed_form="route")
+    assert route.refinement is not None and route.refinement.refiner.residual_config.speed_form == "route"
+    assert route.cfg.refine_speed_form == "route"
+    for name, value in default.model.state_dict().items():  # the same weights
+        assert torch.equal(value, route.model.state_dict()[name])
 
 
 @pytest.mark.parametrize("device", ["bogus", "cuda:7", "meta", "cuda:x"])

@@ -31,6 +31,7 @@ one). A planner trained without semantics (``semantic_dim`` = 0) ignores remote 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -43,6 +44,7 @@ from diffplan.features.batch import PlanningBatch, collate
 from diffplan.geometry import wrap_angle
 from diffplan.model.config import PlannerModelConfig
 from diffplan.model.optimizer.from_batch import BatchRefiner, RefineStats
+from diffplan.model.optimizer.residuals import SPEED_FORMS
 from diffplan.model.planner_model import PlannerModel, PlannerOutput, sanitize_batch
 from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
 from diffplan.sim.datatypes import VehicleParameters
@@ -120,8 +122,10 @@ class LearnedPlanner(Planner):
         process setting), ``llm`` (an LLM run directory from ``diffplan llm train``, required by a
         planner trained with semantic features; ``none`` runs it without them) and ``schedule``
         (the LLM schedule, default ``adaptive``; see ``diffplan.model.semantics.scheduler``),
-        ``refine`` (auto, true, false) and ``post`` (none, or pdm: PLUTO's rule-based choice among
-        the candidates, see ``diffplan.planning.post_pdm``)."""
+        ``refine`` (auto, true, false), ``refine_speed_form`` (the refinement's speed residual at
+        inference, overriding the model config's: paper, one_sided or route, see
+        ``diffplan.model.optimizer.residuals.ResidualConfig``) and ``post`` (none, or pdm: PLUTO's
+        rule-based choice among the candidates, see ``diffplan.planning.post_pdm``)."""
         from diffplan.training.checkpoint import load_weights
 
         opts = dict(options)
@@ -131,10 +135,16 @@ class LearnedPlanner(Planner):
         schedule = _option(opts, "schedule", str, None)
         refine = _switch(_option(opts, "refine", str, "auto"))
         post = _post(_option(opts, "post", str, "none"))
+        speed_form = _option(opts, "refine_speed_form", str, None)
         if opts:
             raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
-                                "(known: device, threads, llm, schedule, refine, post)")
+                                "(known: device, threads, llm, schedule, refine, refine_speed_form, post)")
         weights, cfg = load_weights(Path(path))
+        if speed_form is not None:  # no weight depends on the residual's form
+            if speed_form not in SPEED_FORMS:
+                raise DiffplanError(f"learned planner option refine_speed_form={speed_form!r}: "
+                                    f"one of {', '.join(SPEED_FORMS)}")
+            cfg = replace(cfg, refine_speed_form=speed_form)
         model = PlannerModel(cfg)
         try:
             model.load_state_dict(weights, strict=True)
