@@ -144,6 +144,19 @@ def test_velocity_loss_by_hand_prices_jitter_the_position_loss_hardly_sees() -> 
     assert float(trajectory_loss(jitter, target, valid)) == pytest.approx(0.005, rel=1e-4)
     first = 0.5 * 1.0 ** 2  # step 1: 0.2 m in 0.1 s, 1 m/s too fast
     assert float(velocity_loss(jitter, target, valid)) == pytest.approx((first + 79 * 1.5) / 80, rel=1e-5)
+    # relative: the same jitter on a 30 m/s motorway plan is 2 / 30 of the speed (SmoothL1: 0.5 ·
+    # (2/30)^2), at walking speed (below the 1 m/s floor) it counts as in m/s
+    fast, slow = target.clone(), target.clone()
+    fast[0, :, 0] = 30.0 * t
+    slow[0, :, 0] = 0.5 * t
+    for base, per_step in ((fast, 0.5 * (2 / 30) ** 2), (slow, 1.5)):
+        shaky = base.clone()
+        shaky[0, :, 0] += 0.1 * (-1.0) ** torch.arange(80)
+        first = 0.5 * (1.0 / max(float(base[0, 0, 0]) / 0.1, 1.0)) ** 2  # step 1: 1 m/s too fast
+        assert float(velocity_loss(shaky, base, valid, form="relative")) == pytest.approx(
+            (first + 79 * per_step) / 80, rel=1e-4)
+    with pytest.raises(ValueError, match="one of absolute, relative"):
+        velocity_loss(target, target, valid, form="percent")
     # a step that is not real removes both pairs it belongs to
     valid[0, 10] = False
     jump = target.clone()

@@ -92,6 +92,13 @@ def test_overrides_reach_the_right_config_and_reject_unknown_keys() -> None:
         apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"colour": 1})
     with pytest.raises(DataError, match="must be an integer"):
         apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"epochs": 2.5})
+    overrides = {"loss_velocity": 1, "loss_velocity_form": "relative"}
+    _, t = apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], overrides)
+    assert t.loss_weights.velocity == 1.0 and t.loss_weights.velocity_form == "relative"
+    with pytest.raises(DataError, match="must be a string"):
+        apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"loss_velocity_form": 2})
+    with pytest.raises(DataError, match="loss_velocity_form"):
+        apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"loss_velocity_form": "percent"})
 
 
 def test_the_standard_profile_is_a_budget_for_the_tiny_network() -> None:

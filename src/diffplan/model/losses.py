@@ -68,6 +68,7 @@ class LossWeights:
     ref_free: float = 1.0
     cost: float = 1e-2
     velocity: float = 0.0
+    velocity_form: str = "absolute"  # velocity_loss's form: "absolute" (m/s) or "relative" (÷ expert speed)
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,7 +167,11 @@ def trajectory_loss(traj: Tensor, target: Tensor, valid: Tensor) -> Tensor:
     return (per_step * w).sum() / w.sum().clamp(min=1.0)
 
 
-def velocity_loss(traj: Tensor, target: Tensor, valid: Tensor, dt: float = DT) -> Tensor:
+VELOCITY_FORMS = ("absolute", "relative")
+RELATIVE_SPEED_FLOOR = 1.0  #: m/s: below this expert speed the relative form divides by this
+
+
+def velocity_loss(traj: Tensor, target: Tensor, valid: Tensor, dt: float = DT, form: str = "absolute") -> Tensor:
     """SmoothL1 of the velocity the positions imply, (p_t − p_{t−1}) / dt with p_0 = 0 (the
     subject's current centre), against the expert's, summed over (x, y), averaged over the steps
     whose two ends are real.
@@ -175,11 +180,19 @@ def velocity_loss(traj: Tensor, target: Tensor, valid: Tensor, dt: float = DT) -
     quadratic range hardly at all; but a plan whose first points jitter by 0.1 m per 0.1 s tells
     nuPlan's tracker, which reads speed from the poses alone, ±1 m/s. At walking speed that
     swamps the plan: the ego creeps where the plan says to drive off. This term prices the
-    jitter in m/s. traj, target (..., T, ≥2); valid (..., T).
+    jitter in m/s (``form="absolute"``), or, with ``form="relative"``, as a fraction of the
+    expert's speed (floored at ``RELATIVE_SPEED_FLOOR``): the tracker's error from the same jitter
+    scales as 1 / speed, so the relative form weighs it where it matters and lets motorway steps
+    be. traj, target (..., T, ≥2); valid (..., T).
     """
+    if form not in VELOCITY_FORMS:
+        raise ValueError(f"velocity_loss form {form!r}: one of {', '.join(VELOCITY_FORMS)}")
     zero = traj.new_zeros((*traj.shape[:-2], 1, 2))
     step = torch.diff(torch.cat([zero, traj[..., 0:2]], dim=-2), dim=-2) / dt
     expert = torch.diff(torch.cat([zero, target[..., 0:2]], dim=-2), dim=-2) / dt
+    if form == "relative":
+        scale = torch.linalg.norm(expert, dim=-1, keepdim=True).clamp(min=RELATIVE_SPEED_FLOOR)
+        step, expert = step / scale, expert / scale
     both = valid.clone()
     both[..., 1:] &= valid[..., :-1]
     per_step = F.smooth_l1_loss(step - expert, torch.zeros_like(step), reduction="none").sum(-1)
@@ -251,7 +264,8 @@ def compute_losses(out: PlannerOutput, batch: PlanningBatch, num_modes: int, ref
     total = weights.pred * pred + weights.imi * (plan + cls) + weights.ref_free * ref_free + weights.cost * cost
     velocity = None
     if weights.velocity != 0.0:  # on the trajectory L_plan scores (the executed one, refined or not)
-        velocity = velocity_loss(chosen[has], batch.ego_future[has], fut_valid[has]) if bool(has.any()) else zero
+        velocity = (velocity_loss(chosen[has], batch.ego_future[has], fut_valid[has], form=weights.velocity_form)
+                    if bool(has.any()) else zero)
         total = total + weights.velocity * velocity
     return LossOutput(total=total, plan=plan, cls=cls, pred=pred, ref_free=ref_free, cost=cost, targets=targets,
                       velocity=velocity)

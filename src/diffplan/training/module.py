@@ -21,7 +21,7 @@ from torch import Tensor, nn
 from diffplan.errors import DataError
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.config import PlannerModelConfig
-from diffplan.model.losses import LossOutput, LossWeights, RefineHook, compute_losses
+from diffplan.model.losses import VELOCITY_FORMS, LossOutput, LossWeights, RefineHook, compute_losses
 from diffplan.model.planner_model import PlannerModel, PlannerOutput, SceneEncoding, sanitize_batch
 from diffplan.model.semantics.cache import SemanticBatch, unpack
 
@@ -51,6 +51,7 @@ class TrainConfig:
     loss_ref_free: float = 1.0
     loss_cost: float = 1e-2
     loss_velocity: float = 0.0  # λ of model.losses.velocity_loss (0: off, as in the paper)
+    loss_velocity_form: str = "absolute"  # its form: absolute (m/s) or relative (÷ the expert's speed)
     select_scenarios: int = 0  # closed-loop model selection on this many validation scenarios (0: off)
     select_every: int = 1  # epochs between closed-loop validations (and after the last epoch)
 
@@ -61,6 +62,7 @@ class TrainConfig:
                   "grad_clip": self.grad_clip > 0, "num_workers": self.num_workers >= 0,
                   "perturb_prob": 0 <= self.perturb_prob <= 1, "start_repeats": 1 <= self.start_repeats <= 100,
                   "min_lr_ratio": 0 <= self.min_lr_ratio <= 1, "loss_velocity": self.loss_velocity >= 0,
+                  "loss_velocity_form": self.loss_velocity_form in VELOCITY_FORMS,
                   "val_every_epochs": self.val_every_epochs >= 1,
                   "select_scenarios": self.select_scenarios >= 0, "select_every": self.select_every >= 1}
         for name, ok in checks.items():
@@ -70,7 +72,7 @@ class TrainConfig:
     @property
     def loss_weights(self) -> LossWeights:
         return LossWeights(pred=self.loss_pred, imi=self.loss_imi, ref_free=self.loss_ref_free, cost=self.loss_cost,
-                           velocity=self.loss_velocity)
+                           velocity=self.loss_velocity, velocity_form=self.loss_velocity_form)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -82,7 +84,12 @@ class TrainConfig:
         for key, value in data.items():
             if key not in known:
                 raise DataError(source, key, value, f"unknown training setting; known: {', '.join(sorted(known))}")
-            kind = {"int": int, "float": float}[str(known[key].type)]
+            kind = {"int": int, "float": float, "str": str}[str(known[key].type)]
+            if kind is str:
+                if not isinstance(value, str):
+                    raise DataError(source, key, value, "must be a string")
+                kw[key] = value
+                continue
             fractional = isinstance(value, float) and not value.is_integer()
             if isinstance(value, bool) or not isinstance(value, int | float) or (kind is int and fractional):
                 raise DataError(source, key, value, f"must be {'an integer' if kind is int else 'a number'}")
