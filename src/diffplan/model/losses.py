@@ -61,7 +61,8 @@ RefineHook = Callable[[Tensor, PlannerOutput, PlanningBatch], Refinement]
 @dataclass(frozen=True)
 class LossWeights:
     """λ of L = λ_pred L_pred + λ_imi (L_plan + L_cls) + λ_ref_free L_ref_free + λ_cost L_cost (SPEC §8)
-    + λ_velocity L_velocity (``velocity_loss``; not in the paper, 0 leaves it out)."""
+    + λ_velocity L_velocity (``velocity_loss``; not in the paper, 0 leaves it out; the Diffusion
+    Planner's denoising loss has no such term and ignores it)."""
 
     pred: float = 1.0
     imi: float = 1.0
