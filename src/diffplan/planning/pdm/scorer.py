@@ -194,8 +194,9 @@ def ego_areas(corners: FloatArray, smap: ScoringMap, open_end_width: float | Non
     flat = corners.reshape(-1, 2)
     inside = np.asarray(shapely.intersects_xy(smap.drivable, flat[:, 0], flat[:, 1]), dtype=bool)
     if open_end_width is not None and len(smap.centerline.s) > 1:
-        inside |= past_route_end(flat, smap.centerline, open_end_width)
-        on_route |= past_route_end(pts[4::5], smap.centerline, open_end_width)
+        past = past_route_end(pts, smap.centerline, open_end_width).reshape(n, 5)  # corners, centre
+        inside |= past[:, :4].reshape(-1)
+        on_route |= past[:, 4]
     return EgoAreas(multiple_lanes=((lanes_touched > 1) & ~one_lane_holds_all).reshape(bsz, t),
                     non_drivable=~np.all(inside.reshape(bsz, t, 4), axis=-1), oncoming=~on_route.reshape(bsz, t))
 
