@@ -46,3 +46,13 @@ def test_markdown_shows_intervals_and_pairs() -> None:
     text = _markdown(_table_rows(results), _paired_rows(results), info)
     assert "95 % CI" in text
     assert "| idm → learned | reactive | +25.00 |" in text
+
+
+def test_each_learned_row_is_paired_with_the_baselines_not_with_the_other() -> None:
+    results = _results()
+    results[("learned+post", "reactive")] = [_result("a", 1.0), _result("b", 1.0), _result("c", 1.0)]
+    paired = _paired_rows(results, ("learned", "learned+post"))
+    assert [(p["a"], p["b"]) for p in paired] == [("idm", "learned"), ("idm", "learned+post")]
+    # per scenario B − A: a +50, b +75, c +100 -> mean 75
+    assert paired[1]["difference"] == pytest.approx(75.0)
+    assert (paired[1]["better"], paired[1]["worse"], paired[1]["same"]) == (3, 0, 0)

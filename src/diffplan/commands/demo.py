@@ -1,10 +1,12 @@
 """``diffplan demo``: the whole system on the embedded default, in one command (< 10 min here).
 
 1. generate SUMO traffic on shipped networks (or use ``--data``),
-2. build the feature cache with interaction-aware augmentation,
-3. train the tiny planner briefly,
-4. evaluate it closed loop (non-reactive and reactive) next to IDM and PDM-Closed on scenarios
-   cut from the validation recordings,
+2. build the feature cache with interaction-aware augmentation, every vehicle a subject,
+3. train the tiny planner briefly (the ``standard`` profile's closed-loop recipe: state dropout,
+   PlanTF's state perturbation, repeated start samples),
+4. evaluate it closed loop (non-reactive and reactive), raw and with PLUTO's post-processing
+   (``post=pdm``, the paper's "PLUTO" row), next to IDM and PDM-Closed on scenarios cut from the
+   validation recordings,
 5. print the score table and write ``report.md``, ``summary.json`` and a rollout GIF to ``-o``.
 """
 
@@ -31,6 +33,8 @@ from diffplan.sim.simulator import SimConfig
 #: the embedded default: two seeds of a real network with traffic lights and one synthetic junction;
 #: the dataset split (per source, by recording name) sends ingolstadt_s1 to validation
 DEFAULT_SUMO = (("cross", 0), ("ingolstadt", 0), ("ingolstadt", 1))
+#: the learned planner's rows: raw ("PLUTO w/o refine.") and with PLUTO's post-processing ("PLUTO")
+LEARNED_ROWS = (("learned", ()), ("learned+post", (("post", "pdm"),)))
 
 
 def _stage(console: Console, text: str) -> float:
@@ -80,18 +84,21 @@ def _table_rows(results: dict[tuple[str, str], list[ScenarioResult]]) -> list[di
 
 
 def _paired_rows(results: dict[tuple[str, str], list[ScenarioResult]],
-                 planner: str = "learned") -> list[dict[str, Any]]:
-    """``planner`` against every other planner of its mode on the same scenarios (B − A, paired
-    bootstrap): with a handful of scenarios the interval says how little a difference means."""
+                 planners: tuple[str, ...] = ("learned",)) -> list[dict[str, Any]]:
+    """Each of ``planners`` against every baseline of its mode on the same scenarios (B − A, paired
+    bootstrap; the planners are not paired with each other): with a handful of scenarios the
+    interval says how little a difference means."""
     rows = []
-    for (other, mode), res in results.items():
-        mine = results.get((planner, mode))
-        if other == planner or mine is None:
-            continue
-        cmp = paired_difference({r.scenario_id: r.score for r in res}, {r.scenario_id: r.score for r in mine})
-        d = cmp.difference
-        rows.append({"a": other, "b": planner, "mode": mode, "difference": d.mean, "ci95": [d.low, d.high],
-                     "better": cmp.better, "worse": cmp.worse, "same": cmp.same, "significant": cmp.significant})
+    for planner in planners:
+        for (other, mode), res in results.items():
+            mine = results.get((planner, mode))
+            if other in planners or mine is None:
+                continue
+            cmp = paired_difference({r.scenario_id: r.score for r in res}, {r.scenario_id: r.score for r in mine})
+            d = cmp.difference
+            rows.append({"a": other, "b": planner, "mode": mode, "difference": d.mean, "ci95": [d.low, d.high],
+                         "better": cmp.better, "worse": cmp.worse, "same": cmp.same,
+                         "significant": cmp.significant})
     return rows
 
 
@@ -110,9 +117,11 @@ def _markdown(rows: list[dict[str, Any]], paired: list[dict[str, Any]], info: di
     body = "\n".join([head, sep, *lines, "", "Paired differences on the same scenarios (bootstrap over scenarios):",
                       "", *pair_lines])
     return (f"# diffplan demo\n\n{info['data_note']}\n\n"
-            f"- feature cache: {info['num_samples']} samples ({info['augment']} augmentation), "
-            f"train/val split by recording: {info['split']}\n"
-            f"- planner: tiny preset, {info['epochs']} epochs, run in `{info['run']}`\n"
+            f"- feature cache: {info['num_samples']} samples ({info['augment']} augmentation, every vehicle a "
+            f"subject), train/val split by recording: {info['split']}\n"
+            f"- planner: tiny preset, {info['epochs']} epochs, run in `{info['run']}`; `learned+post` is the "
+            "same model with PLUTO's post-processing (`--option post=pdm`: its candidates rolled out and "
+            "scored by the PDM-Closed scorer)\n"
             f"- closed loop: {info['num_scenarios']} scenarios of the validation recordings, 15 s each, "
             "nuPlan metrics (score = mean CLS x 100 with its 95 % percentile-bootstrap interval over the "
             "scenarios; metric columns are mean scores x 100)\n"
@@ -136,8 +145,10 @@ def demo_cmd(args: argparse.Namespace) -> int:
     _stage(console, "2/5 building the feature cache (interaction-aware augmentation)")
     from diffplan.features.dataset import build_dataset
 
-    manifest = build_dataset(data, out / "dataset", augment="interaction", radius=50.0,
-                             log=lambda s: console.print(s), workers=args.workers)
+    # as the standard profile's cache: every vehicle a subject (SUMO logs them all), one sample per
+    # 2 s; on the default traffic twice the designated-ego samples at 1 s, and more kinds of drive
+    manifest = build_dataset(data, out / "dataset", augment="interaction", radius=50.0, subjects="all",
+                             sample_every=20, log=lambda s: console.print(s), workers=args.workers)
     console.print(f"{manifest.num_samples} samples; per split {manifest.per_split}")
     _stage(console, "3/5 training the tiny planner")
     from diffplan.training.train import train
@@ -148,8 +159,11 @@ def demo_cmd(args: argparse.Namespace) -> int:
     fresh = out / f".model-{os.getpid()}"
     shutil.rmtree(fresh, ignore_errors=True)
     try:
+        # the standard profile's closed-loop recipe (state perturbation on half the samples, the start
+        # samples repeated) on the tiny budget; state dropout is the model's default
         train("tiny", out / "dataset", fresh, overrides={"epochs": args.epochs, "batch_size": 32,
-                                                          "warmup_epochs": min(1.0, float(args.epochs))},
+                                                          "warmup_epochs": min(1.0, float(args.epochs)),
+                                                          "perturb_prob": 0.5, "start_repeats": 4},
               progress=not args.no_progress)
         if run.exists():
             console.print(f"replacing the previous demo model in {run}")
@@ -157,14 +171,15 @@ def demo_cmd(args: argparse.Namespace) -> int:
         fresh.rename(run)
     finally:
         shutil.rmtree(fresh, ignore_errors=True)
-    _stage(console, "4/5 closed-loop evaluation: learned planner vs IDM vs PDM-Closed")
+    _stage(console, "4/5 closed-loop evaluation: learned planner (raw, post-processed) vs IDM vs PDM-Closed")
     scenarios = round_robin(validation_scenarios(data, out / "dataset"), args.max_scenarios)
     console.print(f"{len(scenarios)} scenarios: " + ", ".join(sorted({s.metadata.scenario_type for s in scenarios})))
-    specs = [PlannerSpec("learned", str(run)), PlannerSpec("idm"), PlannerSpec("pdm-closed")]
-    runs = [(spec, SimConfig(mode=mode)) for mode in ("nonreactive", "reactive") for spec in specs]
-    grid = evaluate_grid(scenarios, runs, workers=args.workers)
+    labelled = [(label, PlannerSpec("learned", str(run), options)) for label, options in LEARNED_ROWS]
+    labelled += [("idm", PlannerSpec("idm")), ("pdm-closed", PlannerSpec("pdm-closed"))]
+    runs = [(label, spec, SimConfig(mode=mode)) for mode in ("nonreactive", "reactive") for label, spec in labelled]
+    grid = evaluate_grid(scenarios, [(spec, cfg) for _, spec, cfg in runs], workers=args.workers)
     results: dict[tuple[str, str], list[ScenarioResult]] = {
-        (spec.name, str(cfg.mode)): row for (spec, cfg), row in zip(runs, grid)}
+        (label, str(cfg.mode)): row for (label, _, cfg), row in zip(runs, grid)}
     _stage(console, "5/5 report")
     rows = _table_rows(results)
     from rich.table import Table
@@ -176,7 +191,7 @@ def demo_cmd(args: argparse.Namespace) -> int:
         table.add_row(r["planner"], r["mode"], f"{r['score']:.2f}", _ci_text(r["ci95"]),
                       *(f"{r[m]:.1f}" for m in CLS_METRICS))
     console.print(table)
-    paired = _paired_rows(results)
+    paired = _paired_rows(results, tuple(label for label, _ in LEARNED_ROWS))
     pairs = Table(title="learned planner against the baselines, paired on the same scenarios (B − A)")
     for col in ("A → B", "mode", "B − A", "95 % CI", "better / worse / same"):
         pairs.add_column(col, justify="left" if col in ("A → B", "mode") else "right")
@@ -189,7 +204,7 @@ def demo_cmd(args: argparse.Namespace) -> int:
     learned = results[("learned", "reactive")]
     shown = max(learned, key=lambda r: (r.score, r.scenario_id))
     scn = next(s for s in scenarios if s.id == shown.scenario_id)
-    _, run_result = evaluate_scenario(scn, specs[0], SimConfig(mode="reactive"))
+    _, run_result = evaluate_scenario(scn, labelled[0][1], SimConfig(mode="reactive"))
     gif = animate_log(run_result.log, out / "rollout.gif", title=f"learned planner, {scn.id}")
     info = {"data_note": data_note, "num_samples": manifest.num_samples, "augment": "interaction",
             "split": manifest.split, "epochs": args.epochs, "run": str(run), "num_scenarios": len(scenarios),
