@@ -78,8 +78,9 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func="diffplan.commands.evaluate:evaluate_cmd")
 
     p = sub.add_parser("compare", help="paired comparison of evaluation runs on the scenarios they share")
-    p.add_argument("runs", type=Path, nargs="+", metavar="RUN",
-                   help="`diffplan evaluate -o` folders or their summary.json; the first is the reference")
+    p.add_argument("runs", nargs="+", metavar="RUN",
+                   help="`diffplan evaluate -o` folders or their summary.json; the first is the reference; "
+                        "RUN1,RUN2,… is one planner's seeds (per scenario the mean over them; mean ± std shown)")
     p.add_argument("--labels", nargs="+", help="a name per run (default: its planner)")
     p.add_argument("--allow-mixed-modes", action="store_true",
                    help="compare runs of different closed-loop modes (normally refused)")

@@ -100,3 +100,35 @@ def test_a_run_s_interval_is_the_one_evaluate_printed(tmp_path: Path) -> None:
     printed = bootstrap_mean(list(ordered.values()))  # what the summary's score_ci95 holds
     assert rows[0].common == printed and rows[1].reference == printed
     assert rows[1].common == bootstrap_mean(list(reversed(list(ordered.values()))))
+
+
+def test_a_seed_group_is_scored_per_scenario_by_its_mean_and_shows_its_spread(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from diffplan.evaluation.compare import read_seeds
+
+    ref = _write(tmp_path / "idm", "idm", {"s1": 0.5, "s2": 0.5, "s3": 0.5})
+    seeds = [_write(tmp_path / f"s{i}", "learned", sc) for i, sc in enumerate(
+        [{"s1": 1.0, "s2": 0.0, "s3": 0.5}, {"s1": 0.6, "s2": 0.2, "s3": 0.7}, {"s1": 0.8, "s2": 0.4, "s3": 0.3}])]
+    group = read_seeds(seeds)
+    # per scenario the mean over the seeds: s1 0.8, s2 0.2, s3 0.5; per seed 50, 50, 50
+    assert group.scores == pytest.approx({"s1": 0.8, "s2": 0.2, "s3": 0.5})
+    assert group.seed_scores == pytest.approx((50.0, 50.0, 50.0)) and group.seeds_text == "50.00 ± 0.00 (n=3)"
+    pc = compare([read_run(ref), group])[1].paired
+    assert pc is not None and pc.difference.mean == pytest.approx(0.0) and (pc.better, pc.worse) == (1, 1)
+    assert read_seeds([seeds[0]]).seed_scores == ()  # one path: a plain run
+    out = tmp_path / "cmp.json"
+    assert main(["compare", str(ref), ",".join(map(str, seeds)), "-o", str(out)]) == 0
+    assert "50.00 ± 0.00" in capsys.readouterr().out
+    assert json.loads(out.read_text())["comparisons"][0]["seed_scores"] == pytest.approx([50.0, 50.0, 50.0])
+
+
+def test_a_seed_group_must_share_planner_mode_and_scenarios(tmp_path: Path) -> None:
+    from diffplan.evaluation.compare import read_seeds
+
+    a = _write(tmp_path / "a", "learned", A)
+    with pytest.raises(DataError, match=r"mode='reactive'.*share it"):
+        read_seeds([a, _write(tmp_path / "r", "learned", A, mode="reactive")])
+    with pytest.raises(DataError, match="planner='idm'"):
+        read_seeds([a, _write(tmp_path / "i", "idm", A)])
+    with pytest.raises(DataError, match=r"same scenarios.*missing \['s5'\], extra \['s6'\]"):
+        read_seeds([a, _write(tmp_path / "b", "learned", {**{k: v for k, v in A.items() if k != "s5"}, "s6": 0.1})])

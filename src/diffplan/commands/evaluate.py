@@ -99,9 +99,9 @@ def test_split_cmd(args: argparse.Namespace) -> int:
 def compare_cmd(args: argparse.Namespace) -> int:
     from rich.table import Table
 
-    from diffplan.evaluation.compare import as_dict, compare, read_run
+    from diffplan.evaluation.compare import Row, as_dict, compare, read_seeds
 
-    runs = [read_run(p) for p in args.runs]
+    runs = [read_seeds(group.split(",")) for group in args.runs]
     labels = list(args.labels or [])
     if labels and len(labels) != len(runs):
         raise DiffplanError(f"--labels: {len(labels)} labels for {len(runs)} runs")
@@ -114,16 +114,22 @@ def compare_cmd(args: argparse.Namespace) -> int:
     console = wide_console()
     table = Table(title=f"paired against {ref.run.name} ({ref.run.mode}, {ref.common.n} scenarios): "
                         "B - A per scenario, 95 % paired bootstrap CI")
-    for col in ("planner", "mode", "n common", "score [95 % CI]", "reference on them", "difference [95 % CI]",
-                "better / worse / same", ""):
+    seeded = any(r.run.seed_scores for r in rows)
+    for col in ("planner", "mode", "n common", "score [95 % CI]", *(("seeds: mean ± std",) if seeded else ()),
+                "reference on them", "difference [95 % CI]", "better / worse / same", ""):
         table.add_column(col, justify="left" if col in ("planner", "mode", "") else "right")
-    table.add_row(ref.run.name, ref.run.mode, str(ref.common.n), str(ref.common), "-", "-", "-", "reference")
+
+    def seeds(row: Row) -> tuple[str, ...]:
+        return (row.run.seeds_text,) if seeded else ()
+
+    table.add_row(ref.run.name, ref.run.mode, str(ref.common.n), str(ref.common), *seeds(ref), "-", "-", "-",
+                  "reference")
     for row in rows[1:]:
         assert row.paired is not None
         pc = row.paired
         verdict = ("better" if pc.difference.low > 0 else "worse") if pc.significant else "no significant difference"
-        table.add_row(row.run.name, row.run.mode, str(pc.difference.n), str(row.common), str(row.reference),
-                      str(pc.difference), f"{pc.better} / {pc.worse} / {pc.same}", verdict)
+        table.add_row(row.run.name, row.run.mode, str(pc.difference.n), str(row.common), *seeds(row),
+                      str(row.reference), str(pc.difference), f"{pc.better} / {pc.worse} / {pc.same}", verdict)
         if pc.only_a or pc.only_b:
             console.print(f"{row.run.name}: {len(pc.only_a)} scenarios only in the reference, {len(pc.only_b)} only "
                           "in this run (left out of the comparison)", markup=False, highlight=False)

@@ -4,12 +4,18 @@ Two marginal intervals that overlap do not say that two planners are the same; t
 of the per-scenario difference (``stats.paired_difference``) does. This module reads the
 ``summary.json`` files that ``diffplan evaluate`` writes, checks that they are comparable (the same
 closed-loop mode, scenarios in common) and compares each run with the first one.
+
+A run may be a group of seeds (``read_seeds``): the same planner trained with different seeds and
+scored on the same scenarios. Its score per scenario is the mean over the seeds, so the bootstrap
+over scenarios and the paired difference are those of the seed-averaged planner; the spread of the
+seeds' own scores (mean ± sample std) is kept beside it.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,10 +34,19 @@ class RunScores:
     mode: str
     scores: dict[str, float]
     label: str = ""
+    seed_scores: tuple[float, ...] = ()  # a seed group's per-seed scores (× 100); () for one run
 
     @property
     def name(self) -> str:
         return self.label or self.planner
+
+    @property
+    def seeds_text(self) -> str:
+        """``mean ± std (n=seeds)`` of a seed group; ``-`` for a single run."""
+        if not self.seed_scores:
+            return "-"
+        mean, std = statistics.fmean(self.seed_scores), statistics.stdev(self.seed_scores)
+        return f"{mean:.2f} ± {std:.2f} (n={len(self.seed_scores)})"
 
 
 @dataclass(frozen=True)
@@ -80,6 +95,28 @@ def read_run(path: str | Path) -> RunScores:
     return RunScores(p, raw["planner"], raw["mode"], scores)
 
 
+def read_seeds(paths: Sequence[str | Path]) -> RunScores:
+    """A group of seed runs as one run: per scenario the mean over the seeds. The runs must share
+    planner, mode and scenarios (seeds of one planner on one benchmark); one path is a plain run."""
+    runs = [read_run(p) for p in paths]
+    if len(runs) == 1:
+        return runs[0]
+    first = runs[0]
+    for r in runs[1:]:
+        for key in ("planner", "mode"):
+            if getattr(r, key) != getattr(first, key):
+                raise DataError(r.path, key, getattr(r, key),
+                                f"a seed group's runs share it; {first.path} has {getattr(first, key)!r}")
+        if set(r.scores) != set(first.scores):
+            missing, extra = sorted(set(first.scores) - set(r.scores)), sorted(set(r.scores) - set(first.scores))
+            raise DataError(r.path, "per_scenario", f"{len(r.scores)} ids",
+                            f"seeds must score the same scenarios as {first.path} "
+                            f"(missing {missing[:3]}, extra {extra[:3]})")
+    mean = {k: statistics.fmean(r.scores[k] for r in runs) for k in first.scores}
+    seeds = tuple(100.0 * statistics.fmean(r.scores.values()) for r in runs)
+    return RunScores(first.path, first.planner, first.mode, mean, seed_scores=seeds)
+
+
 def compare(runs: Sequence[RunScores], allow_mixed_modes: bool = False) -> list[Row]:
     """Each run against ``runs[0]`` (the reference) on the scenarios the two have in common."""
     if len(runs) < 2:
@@ -109,7 +146,7 @@ def compare(runs: Sequence[RunScores], allow_mixed_modes: bool = False) -> list[
 def as_dict(rows: Sequence[Row]) -> dict[str, Any]:
     ref = rows[0].run
     out: dict[str, Any] = {"reference": {"path": str(ref.path), "planner": ref.name, "mode": ref.mode,
-                                         "score": rows[0].common.as_dict()},
+                                         "score": rows[0].common.as_dict(), "seed_scores": list(ref.seed_scores)},
                            "ci_method": "paired percentile bootstrap over common scenarios, 10000 resamples, seed 0",
                            "comparisons": []}
     for row in rows[1:]:
@@ -117,6 +154,7 @@ def as_dict(rows: Sequence[Row]) -> dict[str, Any]:
         pc = row.paired
         out["comparisons"].append({
             "path": str(row.run.path), "planner": row.run.name, "mode": row.run.mode,
+            "seed_scores": list(row.run.seed_scores),
             "num_common": pc.difference.n, "score": row.common.as_dict(), "reference_score": row.reference.as_dict(),
             "difference": pc.difference.as_dict(), "significant": pc.significant,
             "better": pc.better, "worse": pc.worse, "same": pc.same,
@@ -124,4 +162,4 @@ def as_dict(rows: Sequence[Row]) -> dict[str, Any]:
     return out
 
 
-__all__ = ["Row", "RunScores", "as_dict", "compare", "read_run"]
+__all__ = ["Row", "RunScores", "as_dict", "compare", "read_run", "read_seeds"]
