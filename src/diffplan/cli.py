@@ -199,7 +199,7 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, nargs="+", help="real logs instead of generated SUMO traffic")
     p.add_argument("-o", "--output", type=Path, default=Path("runs/demo"))
     p.add_argument("--minutes", type=float, default=2.0, help="minutes of SUMO traffic per network")
-    p.add_argument("--epochs", type=int, default=8, help="training epochs of the tiny planner")
+    p.add_argument("--epochs", type=int, default=5, help="training epochs of the tiny planner")
     p.add_argument("--max-scenarios", type=int, default=6, help="closed-loop scenarios per planner and mode")
     p.add_argument("--workers", type=int, default=2,
                    help="processes for SUMO, the feature cache and the closed-loop evaluation")
