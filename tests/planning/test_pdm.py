@@ -40,6 +40,7 @@ from diffplan.planning.pdm.scorer import (
     convex_overlap,
     driving_direction,
     ego_areas,
+    open_route_end,
     past_route_end,
     rects_overlap,
     score_proposals,
@@ -269,6 +270,20 @@ def test_an_open_route_end_leaves_the_cut_map_unjudged() -> None:
                                                  scoring_map().centerline, 4.0), [False, True, False])
     with pytest.raises(ValueError, match="open_route_end_width_m"):
         PDMScorerConfig(open_route_end_width_m=0.0)
+
+
+def test_the_open_route_end_closes_when_the_ego_comes_near() -> None:
+    # same road and rollouts: the box centre starts at 370 + (4.049 - 1.127) / 2 = 371.461, 28.539 m
+    # before the end; the cut stays unjudged while the ego is farther away than open_route_end_until_m
+    roll = straight(np.stack([np.full(41, 10.0), np.full(41, 5.0)]), x0=370.0)
+    for until, drivable in ((28.0, [1.0, 1.0]), (29.0, [0.0, 1.0])):
+        cfg = PDMConfig(scorer=PDMScorerConfig(open_route_end_width_m=4.0, open_route_end_until_m=until))
+        s = score_proposals(roll, observe([]), scoring_map(), VEH, cfg)
+        np.testing.assert_array_equal(s.drivable_area, drivable)
+        assert open_route_end(ego_box(roll.x, roll.y, roll.heading, VEH), scoring_map(), cfg.scorer) == (
+            4.0 if until == 28.0 else None)
+    with pytest.raises(ValueError, match="open_route_end_until_m"):
+        PDMScorerConfig(open_route_end_width_m=4.0, open_route_end_until_m=-1.0)
 
 
 def test_progress_is_normalised_by_the_best_surviving_proposal() -> None:

@@ -21,7 +21,10 @@ candidates, unlike PDM's IDM proposals, are not stopped at red lights before sco
 of the route centreline, where the scenario's map is cut, a candidate is not judged off the road
 (``PDMScorerConfig.open_route_end_width_m``): otherwise, in the last seconds of a highD window,
 every candidate that keeps its speed leaves the cut map within the 4 s rollout and the only
-survivors are hard brakes.
+survivors are hard brakes. The exemption ends when the ego comes within 25 m of the end
+(``open_route_end_until_m``): from there the cut is judged as PDM does and the ego stops on the map.
+Without that, on SinD's short intersection maps the ego itself drove off the cut (the expert ends
+8–17 m before it there, 34–51 m before it in highD windows).
 """
 
 from __future__ import annotations
@@ -49,6 +52,8 @@ REFINED = -2  #: candidate index of the refined best candidate
 #: past the route centreline's end (where the scenario's map is cut) a candidate is not judged off
 #: the road within this distance of the end's tangent line: two lanes either side of the route lane
 OPEN_ROUTE_END_WIDTH_M = 8.0
+#: ... until the ego comes this close to the end (then it must stop on the map)
+OPEN_ROUTE_END_UNTIL_M = 25.0
 
 
 @dataclass(frozen=True)
@@ -60,7 +65,8 @@ class PostConfig:
     ref_free_prob: float = 0.25
     learned_weight: float = 0.3  # learning_based_score_weight
     pdm: PDMConfig = field(default_factory=lambda: PDMConfig(
-        scorer=PDMScorerConfig(red_light_is_collision=True, open_route_end_width_m=OPEN_ROUTE_END_WIDTH_M)))
+        scorer=PDMScorerConfig(red_light_is_collision=True, open_route_end_width_m=OPEN_ROUTE_END_WIDTH_M,
+                               open_route_end_until_m=OPEN_ROUTE_END_UNTIL_M)))
 
     def __post_init__(self) -> None:
         if self.top_k < 1:

@@ -34,10 +34,15 @@ class PDMScorerConfig:
     # stop at the path end anyway); ``post=pdm`` uses it, because learned candidates do not stop
     # there and would all score 0 in the last seconds before the cut.
     open_route_end_width_m: float | None = None
+    # ... until the ego (its box centre, along the centreline) comes this close to the end: from
+    # there on the cut is judged as PDM does, so the ego stops on the map when it really gets there.
+    open_route_end_until_m: float = 0.0
 
     def __post_init__(self) -> None:
         if self.open_route_end_width_m is not None and not self.open_route_end_width_m > 0:
             raise ValueError(f"open_route_end_width_m {self.open_route_end_width_m} must be > 0 (or None)")
+        if not self.open_route_end_until_m >= 0:
+            raise ValueError(f"open_route_end_until_m {self.open_route_end_until_m} must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -383,12 +383,22 @@ def aggregate(no_collision: FloatArray, drivable: FloatArray, direction: FloatAr
     return multiplier, progress, weighted, multiplier * weighted
 
 
+def open_route_end(corners: FloatArray, smap: ScoringMap, sc: PDMScorerConfig) -> float | None:
+    """The width past the route end left unjudged this step (``ego_areas``): the configured one,
+    or None once the ego's box centre now (step 0) is within ``open_route_end_until_m`` of the
+    centreline's end."""
+    if sc.open_route_end_width_m is None or sc.open_route_end_until_m == 0.0:
+        return sc.open_route_end_width_m
+    now = smap.centerline.project(corners[:1, 0].mean(axis=1))[0]
+    return sc.open_route_end_width_m if smap.centerline.s[-1] - now > sc.open_route_end_until_m else None
+
+
 def score_proposals(roll: EgoRollouts, obs: PDMObservation, smap: ScoringMap, vehicle: VehicleParameters,
                     cfg: PDMConfig) -> PDMScores:
     """Score B simulated proposals against the forecast."""
     sc = cfg.scorer
     corners = ego_box(roll.x, roll.y, roll.heading, vehicle)  # (B, T, 4, 2)
-    areas = ego_areas(corners, smap, sc.open_route_end_width_m)
+    areas = ego_areas(corners, smap, open_route_end(corners, smap, sc))
     no_collision, collision_step = at_fault_collisions(roll, corners, areas, obs, sc)
     drivable = np.where(areas.non_drivable.any(axis=1), 0.0, 1.0)
     centers = corners.mean(axis=2)
