@@ -19,7 +19,16 @@ from diffplan.model.config import preset
 from diffplan.model.planner_model import INVALID_SCORE, PlannerModel, PlannerOutput
 from diffplan.planning.interface import PlannerInput, Trajectory
 from diffplan.planning.learned import LearnedPlanner, subject_to_world
-from diffplan.planning.post_pdm import REF_FREE, REFINED, PostConfig, candidate_plans, combine, top_candidates
+from diffplan.planning.post_pdm import (
+    REF_FREE,
+    REFINED,
+    Candidates,
+    PostConfig,
+    candidate_plans,
+    combine,
+    limit_acceleration,
+    top_candidates,
+)
 from diffplan.scenario.datatypes import Scenario
 from diffplan.sim.simulator import SimConfig, SimWorld, history_input, run_scenario
 from diffplan.training.checkpoint import save_weights
@@ -135,6 +144,42 @@ def test_final_score_is_rule_score_plus_weighted_softmax_over_the_top_k() -> Non
                                [0.5 + 0.21, 0.9 + 0.03, 0.075])
     cfg = PostConfig()
     assert (cfg.top_k, cfg.ref_free_prob, cfg.learned_weight, cfg.pdm.proposal_steps) == (20, 0.25, 0.3, 40)
+
+
+def _along(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speeds: np.ndarray) -> Candidates:
+    poses = np.stack([x, y, heading], axis=-1)[None]
+    return Candidates(poses=poses, speeds=speeds[None], prob=np.ones(1), index=np.zeros(1, np.intp))
+
+
+def test_acceleration_limit_retimes_a_plan_along_its_own_path() -> None:
+    t = np.arange(1, 81) * 0.1
+    # from 2 m/s the plan jumps to 10 m/s: re-timed, it speeds up by 2 m/s² (0.2 per step) until 10
+    jump = _along(10.0 * t, np.zeros(80), np.zeros(80), np.full(80, 10.0))
+    out = limit_acceleration(jump, np.zeros(3), 2.0, 2.0, 0.1)
+    expected = np.minimum(2.0 + 0.2 * np.arange(1, 81), 10.0)
+    np.testing.assert_allclose(out.speeds[0], expected, atol=1e-9)
+    np.testing.assert_allclose(out.poses[0, :, 0], np.cumsum(expected * 0.1), atol=1e-9)
+    assert np.all(out.poses[0, :, 0] <= jump.poses[0, :, 0] + 1e-9)  # later, never sooner
+    np.testing.assert_array_equal(out.poses[0, :, 1:], 0.0)
+    # a plan within the limit, and one that brakes hard, are driven as planned
+    for v in (np.full(80, 5.0), np.maximum(5.0 - 0.6 * np.arange(1, 81), 0.0)):
+        x = np.cumsum(v * 0.1)
+        plan = _along(x, np.zeros(80), np.zeros(80), v)
+        kept = limit_acceleration(plan, np.zeros(3), 5.0, 2.0, 0.1)
+        np.testing.assert_allclose(kept.poses, plan.poses, atol=1e-9)
+        np.testing.assert_allclose(kept.speeds[0], v, atol=1e-9)
+    # on a 20 m arc the re-timed poses stay on the arc (chord error at 1 m spacing: 6 mm) with
+    # the arc's heading, and the ego starting from rest covers 0.5 · 2 · 4² = 16 m in 4 s
+    phi = 10.0 * t / 20.0
+    arc = _along(20.0 * np.sin(phi), 20.0 * (1 - np.cos(phi)), phi, np.full(80, 10.0))
+    out = limit_acceleration(arc, np.zeros(3), 0.0, 2.0, 0.1)
+    r = np.hypot(out.poses[0, :, 0], out.poses[0, :, 1] - 20.0)
+    np.testing.assert_allclose(r, 20.0, atol=7e-3)
+    along = 20.0 * np.arctan2(out.poses[0, :, 0], 20.0 - out.poses[0, :, 1])
+    np.testing.assert_allclose(out.poses[0, :, 2], along / 20.0, atol=1e-3)
+    assert along[39] == pytest.approx(0.1 * 0.2 * 40 * 41 / 2, abs=0.01)  # Σ 0.2 i · 0.1 for i ≤ 40
+    with pytest.raises(ValueError, match="max_accel_mps2"):
+        PostConfig(max_accel_mps2=0.0)
 
 
 def test_the_refined_candidate_gets_the_probability_of_the_one_it_refined() -> None:

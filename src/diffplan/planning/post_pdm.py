@@ -54,6 +54,9 @@ REFINED = -2  #: candidate index of the refined best candidate
 OPEN_ROUTE_END_WIDTH_M = 8.0
 #: ... until the ego comes this close to the end (then it must stop on the map)
 OPEN_ROUTE_END_UNTIL_M = 25.0
+#: the fastest speed-up a driven candidate may plan: below nuPlan's comfort bound of 2.40 m/s² on the
+#: driven longitudinal acceleration, with room for the tracker's overshoot
+MAX_ACCEL_MPS2 = 2.0
 
 
 @dataclass(frozen=True)
@@ -64,6 +67,9 @@ class PostConfig:
     top_k: int = 20  # candidate_max_num
     ref_free_prob: float = 0.25
     learned_weight: float = 0.3  # learning_based_score_weight
+    # not PLUTO's: candidates re-timed along their paths to speed up by at most this (m/s², None: as
+    # planned) before they are rolled out, so what is scored is what is driven (``limit_acceleration``)
+    max_accel_mps2: float | None = MAX_ACCEL_MPS2
     pdm: PDMConfig = field(default_factory=lambda: PDMConfig(
         scorer=PDMScorerConfig(red_light_is_collision=True, open_route_end_width_m=OPEN_ROUTE_END_WIDTH_M,
                                open_route_end_until_m=OPEN_ROUTE_END_UNTIL_M)))
@@ -71,6 +77,8 @@ class PostConfig:
     def __post_init__(self) -> None:
         if self.top_k < 1:
             raise ValueError(f"top_k {self.top_k} must be >= 1")
+        if self.max_accel_mps2 is not None and not self.max_accel_mps2 > 0:
+            raise ValueError(f"max_accel_mps2 {self.max_accel_mps2} must be > 0 (or None)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,6 +152,30 @@ def candidate_plans(out: PlannerOutput, refined: torch.Tensor | None,
     return torch.cat(plans).detach().cpu().double().numpy(), index, prob
 
 
+def limit_acceleration(cands: Candidates, pose: FloatArray, speed: float, max_accel: float,
+                       dt: float) -> Candidates:
+    """The candidates re-timed along their own paths (from the rear axle ``pose`` now) so that the
+    speed grows by at most ``max_accel`` · dt per step from the ego's ``speed`` on; where a plan is
+    slower it is followed as planned. A re-timed plan reaches each point of its path later, never
+    sooner, and stays on the path. Learned plans often begin far faster than the ego drives (5–8
+    m/s² in the first 0.5 s on SinD), and PDM's comfort check, one Savitzky–Golay fit over the 4 s
+    rollout, smooths such a burst away while the closed loop, replanning every step, drives it."""
+    k, t = cands.speeds.shape
+    xy = np.concatenate([np.broadcast_to(pose[:2], (k, 1, 2)), cands.poses[:, :, :2]], axis=1)  # (K, T+1, 2)
+    s = np.concatenate([np.zeros((k, 1)), np.cumsum(np.linalg.norm(np.diff(xy, axis=1), axis=-1), axis=1)], axis=1)
+    planned = np.diff(s, axis=1) / dt  # (K, T) speed implied by the path
+    v = np.empty((k, t))
+    now = np.full(k, max(float(speed), 0.0))
+    for i in range(t):
+        now = np.minimum(planned[:, i], now + max_accel * dt)
+        v[:, i] = now
+    s_new = np.minimum(np.cumsum(v * dt, axis=1), s[:, 1:])
+    heading = np.unwrap(np.concatenate([np.full((k, 1), pose[2]), cands.poses[:, :, 2]], axis=1), axis=1)
+    poses = np.stack([np.stack([np.interp(s_new[r], s[r], xy[r, :, 0]), np.interp(s_new[r], s[r], xy[r, :, 1]),
+                                np.interp(s_new[r], s[r], heading[r])], axis=-1) for r in range(k)])
+    return replace(cands, poses=poses, speeds=np.where(v < planned, v, cands.speeds))  # planned: its own speeds
+
+
 def _learned_proposals(poses: FloatArray) -> Proposals:
     """Reference poses (K, k + 1, 3) (now first) as PDM proposals. ``simulate`` reads only the
     poses; the IDM fields mean nothing for a learned plan and are NaN so that nothing uses them."""
@@ -192,6 +224,9 @@ class PDMPostProcessor:
             return None
         red = {lid: self.init.map.lanes[lid].polygon for lid, state in inp.traffic_lights.items()
                if state == LightState.RED and lid in self._route_lanes}
+        if self.cfg.max_accel_mps2 is not None:
+            speed = float(np.hypot(ego.vx[-1], ego.vy[-1]))
+            cands = limit_acceleration(cands, pose, speed, self.cfg.max_accel_mps2, cfg.dt)
         obs = build_observation(inp.agents, pose, vehicle, red, self._collided, cfg)
         self._collided = obs.collided
         k = min(cfg.proposal_steps, cands.poses.shape[1])
