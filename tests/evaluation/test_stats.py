@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from diffplan.evaluation.stats import bootstrap_mean, paired_difference
+from diffplan.evaluation.stats import bootstrap_mean, mean_std, mean_std_text, paired_difference
 
 
 def test_interval_agrees_with_scipys_percentile_bootstrap() -> None:
@@ -50,3 +50,14 @@ def test_paired_comparison_sees_a_small_consistent_gain_that_unpaired_intervals_
     part = paired_difference(a, b2)
     assert part.difference.n == 199 and part.only_a == ("s0",) and part.only_b == ("extra",)
     assert not paired_difference(a, a).significant
+
+
+def test_mean_and_sample_std_by_hand() -> None:
+    assert mean_std([1.0, 2.0, 3.0]) == (2.0, 1.0)
+    assert mean_std([60.0, 64.0]) == (62.0, 2.8284271247461903)  # sqrt(8)
+    assert mean_std([5.0])[1] is None
+    assert mean_std_text([1.0, 2.0, 3.0]) == "2.00 ± 1.00"
+    assert mean_std_text([60.0, 64.0], 1) == "62.0 ± 2.8"
+    assert mean_std_text([70.125]) in ("70.12", "70.13")
+    assert mean_std_text([None, float("nan")]) == "-"
+    assert mean_std_text([None, 4.0, 6.0]) == "5.00 ± 1.41"

@@ -1,5 +1,4 @@
-"""Table formatting: mean ± sample std over seeds by hand, rows in the paper's order, the paper's
-side column, and the plots."""
+"""Table formatting: rows in the paper's order, the paper's side column, and the plots."""
 
 from __future__ import annotations
 
@@ -10,20 +9,9 @@ from typing import Any
 from diffplan.experiments.cells import TABLES, Cell, table_cells
 from diffplan.experiments.plots import write_plots
 from diffplan.experiments.runner import Outcome
-from diffplan.experiments.tables import COLUMNS, fmt, mean_std, write_table
+from diffplan.experiments.tables import COLUMNS, write_table
 
 MACHINE = {"cpu": "test cpu", "cores": 2, "python": "3"}
-
-
-def test_mean_and_sample_std_by_hand() -> None:
-    assert mean_std([1.0, 2.0, 3.0]) == (2.0, 1.0)
-    assert mean_std([60.0, 64.0]) == (62.0, 2.8284271247461903)  # sqrt(8)
-    assert mean_std([5.0])[1] is None
-    assert fmt([1.0, 2.0, 3.0]) == "2.00 ± 1.00"
-    assert fmt([60.0, 64.0], 1) == "62.0 ± 2.8"
-    assert fmt([70.125]) == "70.12" or fmt([70.125]) == "70.13"
-    assert fmt([None, float("nan")]) == "-"
-    assert fmt([None, 4.0, 6.0]) == "5.00 ± 1.41"
 
 
 def summary(score: float, ms: float = 10.0) -> dict[str, Any]:

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from diffplan.errors import DataError, DiffplanError
-from diffplan.evaluation.stats import Interval, PairedComparison, bootstrap_mean, paired_difference
+from diffplan.evaluation.stats import Interval, PairedComparison, bootstrap_mean, mean_std_text, paired_difference
 
 
 @dataclass(frozen=True)
@@ -45,8 +45,7 @@ class RunScores:
         """``mean ± std (n=seeds)`` of a seed group; ``-`` for a single run."""
         if not self.seed_scores:
             return "-"
-        mean, std = statistics.fmean(self.seed_scores), statistics.stdev(self.seed_scores)
-        return f"{mean:.2f} ± {std:.2f} (n={len(self.seed_scores)})"
+        return f"{mean_std_text(self.seed_scores)} (n={len(self.seed_scores)})"
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ what makes a few points of difference testable on a few hundred scenarios.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -90,3 +91,21 @@ def paired_difference(a: Mapping[str, float], b: Mapping[str, float], scale: flo
 
 
 __all__ = ["Interval", "PairedComparison", "bootstrap_mean", "paired_difference"]
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
+    """Mean and sample standard deviation (ddof = 1; None for fewer than two values), the spread
+    over seeds that results report beside a score."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.size == 0:
+        return float("nan"), None
+    return float(arr.mean()), (float(arr.std(ddof=1)) if arr.size > 1 else None)
+
+
+def mean_std_text(values: Sequence[float | None], digits: int = 2) -> str:
+    """``mean ± std`` of the finite values (the single value alone; ``-`` when there is none)."""
+    kept = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    if not kept:
+        return "-"
+    mean, std = mean_std(kept)
+    return f"{mean:.{digits}f}" if std is None else f"{mean:.{digits}f} ± {std:.{digits}f}"

@@ -7,8 +7,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from diffplan.evaluation.stats import mean_std
 from diffplan.experiments.cells import RADII, TableDef
-from diffplan.experiments.tables import RowValues, collect, mean_std
+from diffplan.experiments.tables import RowValues, collect
 
 if TYPE_CHECKING:
     from diffplan.experiments.runner import Outcome

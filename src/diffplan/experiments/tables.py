@@ -12,7 +12,6 @@ its reason, beside the paper's number.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from diffplan.evaluation.stats import Interval, bootstrap_mean
+from diffplan.evaluation.stats import Interval, bootstrap_mean, mean_std, mean_std_text
 from diffplan.experiments.cells import TableDef
 
 if TYPE_CHECKING:
@@ -32,23 +31,6 @@ COLUMNS = (("drivable_area_compliance", "Drivable"), ("driving_direction_complia
            ("no_ego_at_fault_collisions", "Coll."), ("speed_limit_compliance", "Lim."),
            ("time_to_collision_within_bound", "TTC"))
 MODE_TITLE = {"nonreactive": "non-reactive (CLS-NR)", "reactive": "reactive (CLS-R)"}
-
-
-def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
-    """Mean and sample standard deviation (None for fewer than two values)."""
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.size == 0:
-        return float("nan"), None
-    return float(arr.mean()), (float(arr.std(ddof=1)) if arr.size > 1 else None)
-
-
-def fmt(values: Sequence[float | None], digits: int = 2) -> str:
-    """``mean ± std`` (or the single value; ``-`` when nothing scored)."""
-    kept = [float(v) for v in values if v is not None and math.isfinite(float(v))]
-    if not kept:
-        return "-"
-    mean, std = mean_std(kept)
-    return f"{mean:.{digits}f}" if std is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 @dataclass(frozen=True)
@@ -140,16 +122,18 @@ def table_markdown(table: TableDef, rows: Sequence[RowValues]) -> str:
         if table.columns == "metrics":
             head = [table.label_header, "Description", "Score", "95 % CI", *(c for _, c in COLUMNS), "seeds",
                     "paper Score"]
-            body = [[r.variant, _label(r), fmt(r.values("score")), _interval(r),
-                     *(fmt(r.metric(m), 1) for m, _ in COLUMNS), _seeds(r), _paper(r.paper)] for r in mine]
+            body = [[r.variant, _label(r), mean_std_text(r.values("score")), _interval(r),
+                     *(mean_std_text(r.metric(m), 1) for m, _ in COLUMNS), _seeds(r), _paper(r.paper)] for r in mine]
         elif table.columns == "runtime":
             head = [table.label_header, "Score", "Runtime (ms, mean per step)", "seeds", "paper Score",
                     "paper Runtime (ms)"]
-            body = [[f"{r.label} (`{r.variant}`)", fmt(r.values("score")), fmt(r.values("step_ms_mean"), 1), _seeds(r),
-                     _paper(r.paper), _paper(r.paper, runtime=True)] for r in mine]
+            body = [[f"{r.label} (`{r.variant}`)", mean_std_text(r.values("score")),
+                     mean_std_text(r.values("step_ms_mean"), 1), _seeds(r), _paper(r.paper),
+                     _paper(r.paper, runtime=True)] for r in mine]
         else:
             head = [table.label_header, "Score", "train samples", "seeds", "paper Score"]
-            body = [[r.label, fmt(r.values("score")), fmt([m.get("train_samples") if m else None for m in r.models], 0),
+            body = [[r.label, mean_std_text(r.values("score")),
+                     mean_std_text([m.get("train_samples") if m else None for m in r.models], 0),
                      _seeds(r), _paper(r.paper)] for r in mine]
         align = ["---" if i < (2 if table.columns == "metrics" else 1) else "---:" for i in range(len(head))]
         lines = ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|"]
