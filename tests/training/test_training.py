@@ -90,8 +90,12 @@ def test_overrides_reach_the_right_config_and_reject_unknown_keys() -> None:
     assert (m.dim, t.lr, t.epochs, m.features.num_ref_lines) == (32, 5e-4, 3, 4)
     with pytest.raises(DataError, match="unknown setting"):
         apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"colour": 1})
-    with pytest.raises(DataError, match="must be an integer"):
-        apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"epochs": 2.5})
+    for bad in (2.5, True, "3"):
+        with pytest.raises(DataError, match="must be an integer"):
+            apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"epochs": bad})
+    with pytest.raises(DataError, match="must be a number"):
+        apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"lr": "fast"})
+    assert apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"epochs": 2.0})[1].epochs == 2
     overrides = {"loss_velocity": 1, "loss_velocity_form": "relative"}
     _, t = apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], overrides)
     assert t.loss_weights.velocity == 1.0 and t.loss_weights.velocity_form == "relative"

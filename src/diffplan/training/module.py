@@ -28,6 +28,11 @@ from diffplan.model.semantics.cache import SemanticBatch, unpack
 SemanticHook = Callable[[PlanningBatch, SceneEncoding], tuple[Tensor, Tensor]]
 
 
+#: a setting's annotation -> (its type, what the error says a value must be)
+_SETTING_KINDS: dict[str, tuple[type, str]] = {"int": (int, "an integer"), "float": (float, "a number"),
+                                               "str": (str, "a string")}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """Optimisation settings (paper: AdamW, warm-up 3 of 25 epochs to lr 1e-3, batch 128)."""
@@ -84,15 +89,11 @@ class TrainConfig:
         for key, value in data.items():
             if key not in known:
                 raise DataError(source, key, value, f"unknown training setting; known: {', '.join(sorted(known))}")
-            kind = {"int": int, "float": float, "str": str}[str(known[key].type)]
-            if kind is str:
-                if not isinstance(value, str):
-                    raise DataError(source, key, value, "must be a string")
-                kw[key] = value
-                continue
-            fractional = isinstance(value, float) and not value.is_integer()
-            if isinstance(value, bool) or not isinstance(value, int | float) or (kind is int and fractional):
-                raise DataError(source, key, value, f"must be {'an integer' if kind is int else 'a number'}")
+            kind, wanted = _SETTING_KINDS[str(known[key].type)]
+            number = isinstance(value, int | float) and not isinstance(value, bool)
+            if not (isinstance(value, str) if kind is str else
+                    number and (kind is float or not (isinstance(value, float) and not value.is_integer()))):
+                raise DataError(source, key, value, f"must be {wanted}")
             kw[key] = kind(value)
         return TrainConfig(**kw)
 
