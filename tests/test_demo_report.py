@@ -41,9 +41,11 @@ def test_paired_rows_compare_on_the_same_scenarios_and_mode() -> None:
 
 def test_markdown_shows_intervals_and_pairs() -> None:
     results = _results()
-    info = {"data_note": "Data: x", "num_samples": 3, "augment": "interaction", "split": {}, "epochs": 1,
-            "run": "r", "num_scenarios": 3, "wall_s": 1.0, "animation": "g.gif"}
+    info = {"data_note": "Data: x", "num_samples": 3, "augment": "interaction", "subjects": "designated",
+            "sample_every_s": 2.0, "split": {}, "epochs": 1, "run": "r", "num_scenarios": 3, "wall_s": 1.0,
+            "animation": "g.gif"}
     text = _markdown(_table_rows(results), _paired_rows(results), info)
+    assert "3 samples (interaction augmentation, the designated ego as subject, one sample per 2 s)" in text
     assert "95 % CI" in text
     assert "| idm → learned | reactive | +25.00 |" in text
 

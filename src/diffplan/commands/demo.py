@@ -28,6 +28,7 @@ from diffplan.evaluation.runner import ScenarioResult, evaluate_grid, evaluate_s
 from diffplan.evaluation.scenarios import round_robin, validation_scenarios
 from diffplan.evaluation.stats import paired_difference
 from diffplan.metrics import CLS_METRICS
+from diffplan.scenario.datatypes import DT
 from diffplan.sim.simulator import SimConfig
 
 #: the embedded default: two seeds of a real network with traffic lights and one synthetic junction;
@@ -35,6 +36,8 @@ from diffplan.sim.simulator import SimConfig
 DEFAULT_SUMO = (("cross", 0), ("ingolstadt", 0), ("ingolstadt", 1))
 #: the learned planner's rows: raw ("PLUTO w/o refine.") and with PLUTO's post-processing ("PLUTO")
 LEARNED_ROWS = (("learned", ()), ("learned+post", (("post", "pdm"),)))
+#: the cache's subject rule (``AugmentConfig.subjects``) in the report
+SUBJECT_TEXT = {"all": "every vehicle a subject", "designated": "the designated ego as subject"}
 
 
 def _stage(console: Console, text: str) -> float:
@@ -117,8 +120,9 @@ def _markdown(rows: list[dict[str, Any]], paired: list[dict[str, Any]], info: di
     body = "\n".join([head, sep, *lines, "", "Paired differences on the same scenarios (bootstrap over scenarios):",
                       "", *pair_lines])
     return (f"# diffplan demo\n\n{info['data_note']}\n\n"
-            f"- feature cache: {info['num_samples']} samples ({info['augment']} augmentation, every vehicle a "
-            f"subject), train/val split by recording: {info['split']}\n"
+            f"- feature cache: {info['num_samples']} samples ({info['augment']} augmentation, "
+            f"{SUBJECT_TEXT.get(info['subjects'], info['subjects'])}, one sample per "
+            f"{info['sample_every_s']:g} s), train/val split by recording: {info['split']}\n"
             f"- planner: tiny preset, {info['epochs']} epochs, run in `{info['run']}`; `learned+post` is the "
             "same model with PLUTO's post-processing (`--option post=pdm`: its candidates rolled out and "
             "scored by the PDM-Closed scorer)\n"
@@ -206,8 +210,10 @@ def demo_cmd(args: argparse.Namespace) -> int:
     scn = next(s for s in scenarios if s.id == shown.scenario_id)
     _, run_result = evaluate_scenario(scn, labelled[0][1], SimConfig(mode="reactive"))
     gif = animate_log(run_result.log, out / "rollout.gif", title=f"learned planner, {scn.id}")
-    info = {"data_note": data_note, "num_samples": manifest.num_samples, "augment": "interaction",
-            "split": manifest.split, "epochs": args.epochs, "run": str(run), "num_scenarios": len(scenarios),
+    aug = manifest.options["augmentation"]
+    info = {"data_note": data_note, "num_samples": manifest.num_samples, "augment": aug["mode"],
+            "subjects": aug["subjects"], "sample_every_s": aug["sample_every"] * DT, "split": manifest.split,
+            "epochs": args.epochs, "run": str(run), "num_scenarios": len(scenarios),
             "wall_s": time.perf_counter() - t_start, "animation": str(gif)}
     (out / "report.md").write_text(_markdown(rows, paired, info))
     (out / "summary.json").write_text(json.dumps({"rows": rows, "paired": paired, **{k: v for k, v in info.items()
