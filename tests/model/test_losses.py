@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -13,8 +14,10 @@ from diffplan.features.batch import PlanningBatch, collate
 from diffplan.geometry import project_to_polyline
 from diffplan.model.config import preset
 from diffplan.model.losses import (
+    LossOutput,
     LossWeights,
     Refinement,
+    Targets,
     compute_losses,
     prediction_loss,
     project_onto_lines,
@@ -164,21 +167,6 @@ def test_velocity_loss_by_hand_prices_jitter_the_position_loss_hardly_sees() -> 
     assert float(velocity_loss(jump, target, valid)) == 0.0
 
 
-def test_velocity_term_enters_the_total_only_with_its_weight() -> None:
-    model, batch = _model_and_batch()
-    model.eval()
-    with torch.no_grad():
-        out = model(batch)
-        plain = compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length)
-        weighted = compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length, LossWeights(velocity=2.0))
-    assert plain.velocity is None and "velocity" not in plain.scalars()
-    tg = weighted.targets
-    by_hand = velocity_loss(out.trajectories[torch.arange(4), tg.line, tg.mode], batch.ego_future,
-                            batch.ego_future_valid)
-    assert weighted.velocity is not None and float(weighted.velocity) == pytest.approx(float(by_hand), rel=1e-6)
-    assert float(weighted.total) == pytest.approx(float(plain.total) + 2.0 * float(by_hand), rel=1e-5)
-
-
 def _model_and_batch(n: int = 4, seed: int = 0) -> tuple[PlannerModel, PlanningBatch]:
     torch.manual_seed(seed)
     cfg = dataclasses.replace(preset("tiny"), dim=32, num_modes=4, fourier_bands=8, ego_state_dropout=0.0)
@@ -186,12 +174,36 @@ def _model_and_batch(n: int = 4, seed: int = 0) -> tuple[PlannerModel, PlanningB
     return PlannerModel(cfg), collate([random_features(rng) for _ in range(n)])
 
 
-def test_classification_loss_is_cross_entropy_at_the_target_query() -> None:
-    model, batch = _model_and_batch()
+def _losses(model: PlannerModel, out: PlannerOutput, batch: PlanningBatch, **kw: Any) -> LossOutput:
+    return compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length, **kw)
+
+
+def _eval_losses(model: PlannerModel, batch: PlanningBatch, **kw: Any) -> tuple[PlannerOutput, LossOutput]:
+    """The model's output on ``batch`` in eval mode, without gradients, and its losses."""
     model.eval()
     with torch.no_grad():
         out = model(batch)
-        loss = compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length)
+        return out, _losses(model, out, batch, **kw)
+
+
+def _at_target(out: PlannerOutput, tg: Targets) -> torch.Tensor:
+    """Each sample's trajectory at its target (line, mode)."""
+    return out.trajectories[torch.arange(out.trajectories.shape[0]), tg.line, tg.mode]
+
+
+def test_velocity_term_enters_the_total_only_with_its_weight() -> None:
+    model, batch = _model_and_batch()
+    out, plain = _eval_losses(model, batch)
+    weighted = _losses(model, out, batch, weights=LossWeights(velocity=2.0))
+    assert plain.velocity is None and "velocity" not in plain.scalars()
+    by_hand = velocity_loss(_at_target(out, weighted.targets), batch.ego_future, batch.ego_future_valid)
+    assert weighted.velocity is not None and float(weighted.velocity) == pytest.approx(float(by_hand), rel=1e-6)
+    assert float(weighted.total) == pytest.approx(float(plain.total) + 2.0 * float(by_hand), rel=1e-5)
+
+
+def test_classification_loss_is_cross_entropy_at_the_target_query() -> None:
+    model, batch = _model_and_batch()
+    out, loss = _eval_losses(model, batch)
     tg = loss.targets
     flat = out.scores.reshape(4, -1)
     label = tg.line * model.cfg.num_modes + tg.mode
@@ -200,7 +212,7 @@ def test_classification_loss_is_cross_entropy_at_the_target_query() -> None:
     # padded lines have (numerically) zero probability
     assert float(flat.softmax(-1)[:, 2 * model.cfg.num_modes:].sum()) == 0.0
     assert float(loss.plan) == pytest.approx(float(trajectory_loss(
-        out.trajectories[torch.arange(4), tg.line, tg.mode], batch.ego_future, batch.ego_future_valid)), rel=1e-6)
+        _at_target(out, tg), batch.ego_future, batch.ego_future_valid)), rel=1e-6)
 
 
 def test_refinement_hook_replaces_the_target_trajectory() -> None:
@@ -212,11 +224,10 @@ def test_refinement_hook_replaces_the_target_trajectory() -> None:
         return Refinement(trajectory=b.ego_future + 0.0 * traj, cost=torch.tensor(3.0))
 
     out = model(batch)
-    loss = compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length, refine=perfect)
-    tg = loss.targets
-    assert torch.equal(seen[0], out.trajectories[torch.arange(4), tg.line, tg.mode])
+    loss = _losses(model, out, batch, refine=perfect)
+    assert torch.equal(seen[0], _at_target(out, loss.targets))
     assert float(loss.plan.detach()) == 0.0 and float(loss.cost) == 3.0
-    plain = compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length)
+    plain = _losses(model, out, batch)
     expected = float((plain.total - plain.plan).detach()) + 1e-2 * 3.0
     assert float(loss.total.detach()) == pytest.approx(expected, rel=1e-5)
 
@@ -227,7 +238,7 @@ def test_every_loss_decreases_when_overfitting_a_tiny_batch() -> None:
     history = []
     for _ in range(40):
         out = model(batch)
-        loss = compute_losses(out, batch, model.cfg.num_modes, model.cfg.ref_length)
+        loss = _losses(model, out, batch)
         opt.zero_grad()
         loss.total.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
