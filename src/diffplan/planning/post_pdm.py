@@ -24,7 +24,11 @@ every candidate that keeps its speed leaves the cut map within the 4 s rollout a
 survivors are hard brakes. The exemption ends when the ego comes within 25 m of the end
 (``open_route_end_until_m``): from there the cut is judged as PDM does and the ego stops on the map.
 Without that, on SinD's short intersection maps the ego itself drove off the cut (the expert ends
-8–17 m before it there, 34–51 m before it in highD windows).
+8–17 m before it there, 34–51 m before it in highD windows). Not in PLUTO either: before the
+rollouts, every candidate is re-timed along its own path to speed up by at most 2 m/s²
+(``limit_acceleration``). Learned plans often start far faster than the ego drives, PDM's comfort
+check (one Savitzky–Golay fit over the 4 s rollout) does not see such a burst, and replanning every
+0.1 s drives it: on SinD, B's seed 1 broke nuPlan's 2.40 m/s² bound in 43 of 64 scenarios.
 """
 
 from __future__ import annotations
