@@ -153,14 +153,21 @@ def _along(x: np.ndarray, y: np.ndarray, heading: np.ndarray, speeds: np.ndarray
 
 def test_acceleration_limit_retimes_a_plan_along_its_own_path() -> None:
     t = np.arange(1, 81) * 0.1
-    # from 2 m/s the plan jumps to 10 m/s: re-timed, it speeds up by 2 m/s² (0.2 per step) until 10
+    # from 2 m/s the plan jumps to 10 m/s: re-timed, it follows the envelope 2 t + t² (2 m/s²),
+    # which stays behind 10 t until it meets it at 8 s; each step's speed is its mean, 2 + 2 t - 0.1
     jump = _along(10.0 * t, np.zeros(80), np.zeros(80), np.full(80, 10.0))
     out = limit_acceleration(jump, np.zeros(3), 2.0, 2.0, 0.1)
-    expected = np.minimum(2.0 + 0.2 * np.arange(1, 81), 10.0)
-    np.testing.assert_allclose(out.speeds[0], expected, atol=1e-9)
-    np.testing.assert_allclose(out.poses[0, :, 0], np.cumsum(expected * 0.1), atol=1e-9)
+    np.testing.assert_allclose(out.poses[0, :, 0], 2.0 * t + t ** 2, atol=1e-9)
+    np.testing.assert_allclose(out.speeds[0, :79], 2.0 + 2.0 * t[:79] - 0.1, atol=1e-9)
+    assert out.speeds[0, 79] == 10.0  # the point at 8 s is on time: the plan's own speed
     assert np.all(out.poses[0, :, 0] <= jump.poses[0, :, 0] + 1e-9)  # later, never sooner
     np.testing.assert_array_equal(out.poses[0, :, 1:], 0.0)
+    # ±0.1 m of jitter on a 25 m/s plan from 25 m/s: only the points ahead of 25 t + t² move, and
+    # the plan loses no speed (a per-step speed limit would ratchet down on every short step)
+    x = 25.0 * t + 0.1 * (-1.0) ** np.arange(80)
+    out = limit_acceleration(_along(x, np.zeros(80), np.zeros(80), np.full(80, 25.0)), np.zeros(3), 25.0, 2.0, 0.1)
+    np.testing.assert_allclose(out.poses[0, :, 0], np.minimum(x, 25.0 * t + t ** 2), atol=1e-9)
+    assert out.poses[0, -1, 0] == pytest.approx(x[-1])
     # a plan within the limit, and one that brakes hard, are driven as planned
     for v in (np.full(80, 5.0), np.maximum(5.0 - 0.6 * np.arange(1, 81), 0.0)):
         x = np.cumsum(v * 0.1)
@@ -169,15 +176,15 @@ def test_acceleration_limit_retimes_a_plan_along_its_own_path() -> None:
         np.testing.assert_allclose(kept.poses, plan.poses, atol=1e-9)
         np.testing.assert_allclose(kept.speeds[0], v, atol=1e-9)
     # on a 20 m arc the re-timed poses stay on the arc (chord error at 1 m spacing: 6 mm) with
-    # the arc's heading, and the ego starting from rest covers 0.5 · 2 · 4² = 16 m in 4 s
+    # the arc's heading, and the ego starting from rest covers 2 · 4² / 2 = 16 m in 4 s
     phi = 10.0 * t / 20.0
     arc = _along(20.0 * np.sin(phi), 20.0 * (1 - np.cos(phi)), phi, np.full(80, 10.0))
     out = limit_acceleration(arc, np.zeros(3), 0.0, 2.0, 0.1)
     r = np.hypot(out.poses[0, :, 0], out.poses[0, :, 1] - 20.0)
     np.testing.assert_allclose(r, 20.0, atol=7e-3)
-    along = 20.0 * np.arctan2(out.poses[0, :, 0], 20.0 - out.poses[0, :, 1])
+    along = 20.0 * np.unwrap(np.arctan2(out.poses[0, :, 0], 20.0 - out.poses[0, :, 1]))  # 64 m: past a half turn
     np.testing.assert_allclose(out.poses[0, :, 2], along / 20.0, atol=1e-3)
-    assert along[39] == pytest.approx(0.1 * 0.2 * 40 * 41 / 2, abs=0.01)  # Σ 0.2 i · 0.1 for i ≤ 40
+    assert along[39] == pytest.approx(16.0, abs=0.01)
     with pytest.raises(ValueError, match="max_accel_mps2"):
         PostConfig(max_accel_mps2=0.0)
 

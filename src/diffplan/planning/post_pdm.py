@@ -25,10 +25,11 @@ survivors are hard brakes. The exemption ends when the ego comes within 25 m of 
 (``open_route_end_until_m``): from there the cut is judged as PDM does and the ego stops on the map.
 Without that, on SinD's short intersection maps the ego itself drove off the cut (the expert ends
 8–17 m before it there, 34–51 m before it in highD windows). Not in PLUTO either: before the
-rollouts, every candidate is re-timed along its own path to speed up by at most 2 m/s²
-(``limit_acceleration``). Learned plans often start far faster than the ego drives, PDM's comfort
-check (one Savitzky–Golay fit over the 4 s rollout) does not see such a burst, and replanning every
-0.1 s drives it: on SinD, B's seed 1 broke nuPlan's 2.40 m/s² bound in 43 of 64 scenarios.
+rollouts, every candidate is re-timed along its own path so that it runs nowhere ahead of the ego
+speeding up at 2 m/s² (``limit_acceleration``). Learned plans often start far faster than the ego
+drives, PDM's comfort check (one Savitzky–Golay fit over the 4 s rollout) does not see such a
+burst, and replanning every 0.1 s drives it: on SinD, B's seed 1 broke nuPlan's 2.40 m/s² bound in
+43 of 64 scenarios.
 """
 
 from __future__ import annotations
@@ -71,8 +72,9 @@ class PostConfig:
     top_k: int = 20  # candidate_max_num
     ref_free_prob: float = 0.25
     learned_weight: float = 0.3  # learning_based_score_weight
-    # not PLUTO's: candidates re-timed along their paths to speed up by at most this (m/s², None: as
-    # planned) before they are rolled out, so what is scored is what is driven (``limit_acceleration``)
+    # not PLUTO's: candidates re-timed along their paths to run nowhere ahead of the ego speeding up
+    # at this (m/s², None: as planned) before they are rolled out, so what is scored is what is
+    # driven (``limit_acceleration``)
     max_accel_mps2: float | None = MAX_ACCEL_MPS2
     pdm: PDMConfig = field(default_factory=lambda: PDMConfig(
         scorer=PDMScorerConfig(red_light_is_collision=True, open_route_end_width_m=OPEN_ROUTE_END_WIDTH_M,
@@ -158,26 +160,30 @@ def candidate_plans(out: PlannerOutput, refined: torch.Tensor | None,
 
 def limit_acceleration(cands: Candidates, pose: FloatArray, speed: float, max_accel: float,
                        dt: float) -> Candidates:
-    """The candidates re-timed along their own paths (from the rear axle ``pose`` now) so that the
-    speed grows by at most ``max_accel`` · dt per step from the ego's ``speed`` on; where a plan is
-    slower it is followed as planned. A re-timed plan reaches each point of its path later, never
-    sooner, and stays on the path. Learned plans often begin far faster than the ego drives (5–8
-    m/s² in the first 0.5 s on SinD), and PDM's comfort check, one Savitzky–Golay fit over the 4 s
-    rollout, smooths such a burst away while the closed loop, replanning every step, drives it."""
+    """The candidates re-timed along their own paths (from the rear axle ``pose`` now) so that none
+    runs ahead of the ego speeding up at ``max_accel`` from its ``speed``: a plan point is reached
+    at its planned time where the envelope v·t + a·t²/2 allows, else later, on the envelope. A plan
+    that never runs ahead is driven as planned; a re-timed one reaches each point of its path later,
+    never sooner, and stays on the path. The envelope caps the distance, not each step's speed, so
+    the jitter of a plan's points does not ratchet its speed down. Learned plans often begin far
+    faster than the ego drives (5–8 m/s² in the first 0.5 s on SinD), and PDM's comfort check, one
+    Savitzky–Golay fit over the 4 s rollout, smooths such a burst away while the closed loop,
+    replanning every step, drives it."""
     k, t = cands.speeds.shape
     xy = np.concatenate([np.broadcast_to(pose[:2], (k, 1, 2)), cands.poses[:, :, :2]], axis=1)  # (K, T+1, 2)
     s = np.concatenate([np.zeros((k, 1)), np.cumsum(np.linalg.norm(np.diff(xy, axis=1), axis=-1), axis=1)], axis=1)
-    planned = np.diff(s, axis=1) / dt  # (K, T) speed implied by the path
-    v = np.empty((k, t))
-    now = np.full(k, max(float(speed), 0.0))
-    for i in range(t):
-        now = np.minimum(planned[:, i], now + max_accel * dt)
-        v[:, i] = now
-    s_new = np.minimum(np.cumsum(v * dt, axis=1), s[:, 1:])
+    time = dt * np.arange(1, t + 1)
+    envelope = max(float(speed), 0.0) * time + 0.5 * max_accel * time ** 2
+    capped = s[:, 1:] > envelope
+    if not capped.any():
+        return cands
+    s_new = np.minimum(s[:, 1:], envelope)
+    v = np.diff(s_new, axis=1, prepend=0.0) / dt
     heading = np.unwrap(np.concatenate([np.full((k, 1), pose[2]), cands.poses[:, :, 2]], axis=1), axis=1)
     poses = np.stack([np.stack([np.interp(s_new[r], s[r], xy[r, :, 0]), np.interp(s_new[r], s[r], xy[r, :, 1]),
                                 np.interp(s_new[r], s[r], heading[r])], axis=-1) for r in range(k)])
-    return replace(cands, poses=poses, speeds=np.where(v < planned, v, cands.speeds))  # planned: its own speeds
+    poses[~capped] = cands.poses[~capped]
+    return replace(cands, poses=poses, speeds=np.where(capped, v, cands.speeds))
 
 
 def _learned_proposals(poses: FloatArray) -> Proposals:
