@@ -15,6 +15,7 @@ from diffplan.errors import DiffplanError
 from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.evaluation.runner import evaluate
 from diffplan.features.batch import PlanningBatch
+from diffplan.geometry import wrap_angle
 from diffplan.model.config import preset
 from diffplan.model.planner_model import INVALID_SCORE, PlannerModel, PlannerOutput
 from diffplan.planning.interface import PlannerInput, Trajectory
@@ -183,7 +184,7 @@ def test_acceleration_limit_retimes_a_plan_along_its_own_path() -> None:
     r = np.hypot(out.poses[0, :, 0], out.poses[0, :, 1] - 20.0)
     np.testing.assert_allclose(r, 20.0, atol=7e-3)
     along = 20.0 * np.unwrap(np.arctan2(out.poses[0, :, 0], 20.0 - out.poses[0, :, 1]))  # 64 m: past a half turn
-    np.testing.assert_allclose(out.poses[0, :, 2], along / 20.0, atol=1e-3)
+    np.testing.assert_allclose(out.poses[0, :, 2], wrap_angle(along / 20.0), atol=1e-3)  # wrapped to [-π, π)
     assert along[39] == pytest.approx(16.0, abs=0.01)
     with pytest.raises(ValueError, match="max_accel_mps2"):
         PostConfig(max_accel_mps2=0.0)

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from diffplan.geometry import wrap_angle
 from diffplan.model.planner_model import INVALID_SCORE, PlannerOutput
 from diffplan.planning.interface import PlannerInitialization, PlannerInput, Trajectory
 from diffplan.planning.pdm.config import PDMConfig, PDMScorerConfig
@@ -181,7 +182,7 @@ def limit_acceleration(cands: Candidates, pose: FloatArray, speed: float, max_ac
     v = np.diff(s_new, axis=1, prepend=0.0) / dt
     heading = np.unwrap(np.concatenate([np.full((k, 1), pose[2]), cands.poses[:, :, 2]], axis=1), axis=1)
     poses = np.stack([np.stack([np.interp(s_new[r], s[r], xy[r, :, 0]), np.interp(s_new[r], s[r], xy[r, :, 1]),
-                                np.interp(s_new[r], s[r], heading[r])], axis=-1) for r in range(k)])
+                                wrap_angle(np.interp(s_new[r], s[r], heading[r]))], axis=-1) for r in range(k)])
     poses[~capped] = cands.poses[~capped]
     return replace(cands, poses=poses, speeds=np.where(capped, v, cands.speeds))
 
