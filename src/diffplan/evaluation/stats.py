@@ -90,9 +90,6 @@ def paired_difference(a: Mapping[str, float], b: Mapping[str, float], scale: flo
         only_a=tuple(sorted(set(a) - set(b))), only_b=tuple(sorted(set(b) - set(a))))
 
 
-__all__ = ["Interval", "PairedComparison", "bootstrap_mean", "paired_difference"]
-
-
 def mean_std(values: Sequence[float]) -> tuple[float, float | None]:
     """Mean and sample standard deviation (ddof = 1; None for fewer than two values), the spread
     over seeds that results report beside a score."""
@@ -109,3 +106,6 @@ def mean_std_text(values: Sequence[float | None], digits: int = 2) -> str:
         return "-"
     mean, std = mean_std(kept)
     return f"{mean:.{digits}f}" if std is None else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+
+__all__ = ["Interval", "PairedComparison", "bootstrap_mean", "mean_std", "mean_std_text", "paired_difference"]
