@@ -235,8 +235,8 @@ class PDMPostProcessor:
             return None
         red = {lid: self.init.map.lanes[lid].polygon for lid, state in inp.traffic_lights.items()
                if state == LightState.RED and lid in self._route_lanes}
+        speed = float(np.hypot(ego.vx[-1], ego.vy[-1]))
         if self.cfg.max_accel_mps2 is not None:
-            speed = float(np.hypot(ego.vx[-1], ego.vy[-1]))
             cands = limit_acceleration(cands, pose, speed, self.cfg.max_accel_mps2, cfg.dt)
         obs = build_observation(inp.agents, pose, vehicle, red, self._collided, cfg)
         self._collided = obs.collided
@@ -246,7 +246,7 @@ class PDMPostProcessor:
         scores = score_proposals(rollouts, obs, smap, vehicle, cfg)
         final = combine(scores.total, cands.prob, self.cfg.learned_weight)
         chosen = int(np.argmax(final))
-        brake = needs_emergency_brake(_row(scores, chosen), float(np.hypot(ego.vx[-1], ego.vy[-1])), cfg)
+        brake = needs_emergency_brake(_row(scores, chosen), speed, cfg)
         traj = (brake_trajectory(ego, vehicle, cfg) if brake
                 else Trajectory(poses=cands.poses[chosen].copy(), speeds=cands.speeds[chosen].copy()))
         return PostStep(cands, rollouts, scores, final, chosen, brake, traj)
