@@ -15,7 +15,7 @@ from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.config import PlannerModelConfig, preset
 from diffplan.model.planner_model import PlannerModel, PlannerOutput
-from diffplan.planning.learned import LearnedPlanner, subject_to_world
+from diffplan.planning.learned import LearnedPlanner, motion_headings, subject_to_world
 from diffplan.sim.datatypes import VehicleParameters
 from diffplan.sim.simulator import SimConfig, run_scenario
 from diffplan.training.checkpoint import save_weights
@@ -75,6 +75,52 @@ def test_closed_loop_follows_the_model_plan_in_world_coordinates() -> None:
     np.testing.assert_allclose(ego.heading, 0.0, atol=1e-6)
 
 
+def test_motion_headings_are_the_plans_direction_of_motion() -> None:
+    """By hand: a fast straight plan whose headings are off keeps its positions and gets heading
+    0; a fast plan around a circle gets the circle's tangent at each point, also at the first
+    (from the origin) and the last; a slow plan keeps the model's headings, and one in between
+    (7.5 m/s: half-way from 5 to 10 m/s) gets half the turn."""
+    t = np.arange(1, 81) * 0.1
+    straight = np.stack([20.0 * t, np.zeros_like(t), np.full_like(t, -0.01), np.full_like(t, 20.0)], -1)
+    out = motion_headings(straight)
+    np.testing.assert_allclose(out[:, 2], 0.0, atol=1e-12)
+    np.testing.assert_array_equal(out[:, [0, 1, 3]], straight[:, [0, 1, 3]])
+    assert straight[0, 2] == -0.01  # the input is not changed
+    radius, v = 40.0, 12.0
+    h = v * t / radius  # the tangent's direction; the circle starts at the origin heading 0
+    circle = np.stack([radius * np.sin(h), radius - radius * np.cos(h), np.zeros_like(t), np.full_like(t, v)], -1)
+    np.testing.assert_allclose(motion_headings(circle)[:-1, 2], h[:-1], atol=1e-12)  # a chord's direction
+    assert motion_headings(circle)[-1, 2] == pytest.approx(h[-1], abs=2e-4)  # one-sided, second order
+    slow = np.stack([4.9 * t, np.zeros_like(t), np.full_like(t, 0.2), np.zeros_like(t)], -1)
+    np.testing.assert_allclose(motion_headings(slow)[:, 2], 0.2, atol=1e-12)
+    between = np.stack([7.5 * t, np.zeros_like(t), np.full_like(t, -0.01), np.zeros_like(t)], -1)
+    np.testing.assert_allclose(motion_headings(between)[:, 2], -0.005, atol=1e-9)
+    batch = motion_headings(np.stack([straight, circle]))  # (K, T, 4) candidates at once
+    np.testing.assert_allclose(batch[1], motion_headings(circle))
+
+
+class _Skewed(_Straight):
+    """Positions straight ahead, headings 0.01 rad to the right of them."""
+
+    def forward(self, batch: PlanningBatch, semantic: torch.Tensor | None = None,
+                semantic_mask: torch.Tensor | None = None) -> PlannerOutput:
+        out = super().forward(batch)
+        return dataclasses.replace(out, best=out.best.index_fill(-1, torch.tensor([2]), -0.01))
+
+
+@pytest.mark.parametrize(("heading", "drift"), [("model", True), ("motion", False)])
+def test_headings_from_motion_keep_the_tracker_on_the_plans_path(heading: str, drift: bool) -> None:
+    """The LQR tracker steers by the plan's headings: with the model's skewed ones the ego leaves
+    the planned line, with the ones its positions imply it stays on it."""
+    torch.manual_seed(0)
+    planner = LearnedPlanner(_Skewed(CFG), heading=heading)
+    scenario = road_scenario([(0.0, 0.0, 0.0, 10.0)])
+    result = run_scenario(scenario, planner, SimConfig(steps=100))
+    assert result.failure == ""
+    lateral = np.abs(result.log.ego.y).max()
+    assert (lateral > 0.3) if drift else (lateral < 0.05), lateral
+
+
 def test_learned_planner_runs_closed_loop_from_a_run_directory(run_dir: Path) -> None:
     scenario = road_scenario([(0.0, 0.0, 0.0, 8.0), (30.0, 0.0, 0.0, 6.0), (5.0, 3.5, 0.0, 9.0)])
     planner = build_planner(PlannerSpec("learned", str(run_dir), (("threads", "1"),)), scenario)
@@ -101,6 +147,9 @@ def test_bad_checkpoints_and_options_give_clear_errors(run_dir: Path, tmp_path: 
         LearnedPlanner.from_checkpoint(str(tmp_path / "missing"))
     with pytest.raises(DiffplanError, match="unknown learned planner options: colour"):
         LearnedPlanner.from_checkpoint(str(run_dir), colour="red")
+    with pytest.raises(DiffplanError, match="heading='true' must be one of model, motion"):
+        LearnedPlanner.from_checkpoint(str(run_dir), heading="true")
+    assert LearnedPlanner.from_checkpoint(str(run_dir), heading="Motion").heading == "motion"
     with pytest.raises(DiffplanError, match="threads='many'"):
         LearnedPlanner.from_checkpoint(str(run_dir), threads="many")
     with pytest.raises(DiffplanError, match="refine_speed_form='fast': one of paper, one_sided, route"):

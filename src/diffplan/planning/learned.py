@@ -54,6 +54,9 @@ if TYPE_CHECKING:
     from diffplan.planning.post_pdm import PDMPostProcessor, PostStep
 
 POST_CHOICES = ("none", "pdm")  #: values of the ``post`` option
+HEADING_CHOICES = ("model", "motion")  #: values of the ``heading`` option
+#: centre displacement per step (m) over which the headings blend from the model's to the motion's: 5 to 10 m/s
+MOTION_BLEND_M = (0.5, 1.0)
 
 
 def subject_to_world(traj: NDArray[np.floating], origin: NDArray[np.floating],
@@ -71,6 +74,36 @@ def subject_to_world(traj: NDArray[np.floating], origin: NDArray[np.floating],
     return poses, np.maximum(t[..., 3], 0.0)
 
 
+def motion_headings(traj: NDArray[np.floating], blend: tuple[float, float] = MOTION_BLEND_M) -> NDArray[np.float64]:
+    """Box-centre plans (..., T, 4) (x, y, θ, v at t = dt ... T dt in the subject frame, whose
+    origin is the box centre now) with each θ turned to the direction in which the plan's
+    positions move where the plan is fast: fully where the centre moves at least ``blend[1]`` per
+    step, not at all below ``blend[0]``, linearly in between. The direction of motion: central
+    differences, the origin as the point before the first, a second-order one-sided difference
+    at the last point.
+
+    The model regresses positions and headings separately, and an under-trained one lets them
+    disagree: on a motorway its positions return to the lane while its headings keep pointing
+    0.3° off it. The tracker (nuPlan's LQR, started at the ego's own pose) steers by the
+    headings' curvature alone, so the ego drifts out of the lane. At low speed the positions'
+    jitter (0.05–0.3 m between steps) swamps a step of a few decimetres, and there the model's
+    headings are the better ones (taking the motion's at 1 m/s and above drove 8 of 8 SinD
+    scenarios off the road). The centre's direction of motion is ahead of a no-slip heading by
+    the slip angle asin(d·κ) on a curve (0.06 rad at a 25 m radius); the curvature it gives the
+    tracker is the same on a steady arc."""
+    t = np.array(traj, dtype=np.float64)
+    centre = np.concatenate([np.zeros((*t.shape[:-2], 1, 2)), t[..., :2]], axis=-2)  # (..., T+1, 2), row 0: now
+    d = np.empty_like(t[..., :2])  # (..., T, 2) the direction of motion at plan steps 1..T
+    d[..., :-1, :] = centre[..., 2:, :] - centre[..., :-2, :]
+    d[..., -1, :] = 1.5 * centre[..., -1, :] - 2.0 * centre[..., -2, :] + 0.5 * centre[..., -3, :]
+    step = np.linalg.norm(np.diff(centre, axis=-2), axis=-1)  # (..., T) distance into each point
+    step = np.minimum(step, np.concatenate([step[..., 1:], step[..., -1:]], axis=-1))
+    weight = np.clip((step - blend[0]) / (blend[1] - blend[0]), 0.0, 1.0)
+    turn = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - t[..., 2])
+    t[..., 2] = wrap_angle(t[..., 2] + weight * turn)
+    return t
+
+
 def _option(options: dict[str, Any], key: str, kind: type, default: Any) -> Any:
     if key not in options:
         return default
@@ -86,11 +119,14 @@ class LearnedPlanner(Planner):
 
     def __init__(self, model: PlannerModel, device: str = "cpu", threads: int = 1,
                  semantic: ScheduledSemantics | None = None, refine: bool | None = None,
-                 post: str = "none") -> None:
+                 post: str = "none", heading: str = "model") -> None:
         """``refine``: None follows the model config, True forces the refinement (with the model's
         weight network, or an untrained one if the model has none), False turns it off. ``post``:
-        ``none`` drives the model's best candidate, ``pdm`` PLUTO's post-processed choice."""
+        ``none`` drives the model's best candidate, ``pdm`` PLUTO's post-processed choice.
+        ``heading``: ``model`` drives the headings the model predicts, ``motion`` the ones its
+        positions imply (``motion_headings``), for the driven plan and every post candidate."""
         self.post = _post(post)
+        self.heading = _choice("heading", heading, HEADING_CHOICES)
         self.model = model.to(device).eval()
         self.refinement = _refinement(model, refine)
         if self.refinement is not None:
@@ -125,7 +161,8 @@ class LearnedPlanner(Planner):
         ``refine`` (auto, true, false), ``refine_speed_form`` (the refinement's speed residual at
         inference, overriding the model config's: paper, one_sided or route, see
         ``diffplan.model.optimizer.residuals.ResidualConfig``) and ``post`` (none, or pdm: PLUTO's
-        rule-based choice among the candidates, see ``diffplan.planning.post_pdm``)."""
+        rule-based choice among the candidates, see ``diffplan.planning.post_pdm``) and ``heading``
+        (model, or motion: the headings the plan's positions imply, see ``motion_headings``)."""
         from diffplan.training.checkpoint import load_weights
 
         opts = dict(options)
@@ -135,10 +172,11 @@ class LearnedPlanner(Planner):
         schedule = _option(opts, "schedule", str, None)
         refine = _switch(_option(opts, "refine", str, "auto"))
         post = _post(_option(opts, "post", str, "none"))
+        heading = _choice("heading", _option(opts, "heading", str, "model"), HEADING_CHOICES)
         speed_form = _option(opts, "refine_speed_form", str, None)
         if opts:
             raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
-                                "(known: device, threads, llm, schedule, refine, refine_speed_form, post)")
+                                "(known: device, threads, llm, schedule, refine, refine_speed_form, post, heading)")
         weights, cfg = load_weights(Path(path))
         if speed_form is not None:  # no weight depends on the residual's form
             if speed_form not in SPEED_FORMS:
@@ -161,7 +199,8 @@ class LearnedPlanner(Planner):
             from diffplan.model.semantics.run import scheduled_source
 
             semantic = scheduled_source(llm, schedule or "adaptive", cfg, device)
-        return LearnedPlanner(model, device=device, threads=threads, semantic=semantic, refine=refine, post=post)
+        return LearnedPlanner(model, device=device, threads=threads, semantic=semantic, refine=refine, post=post,
+                              heading=heading)
 
     def initialize(self, init: PlannerInitialization) -> None:
         self._init = init
@@ -222,8 +261,12 @@ class LearnedPlanner(Planner):
             chosen = self._post_process(inp, out, refined, origin)
             if chosen is not None:
                 return chosen
-        poses, speeds = subject_to_world(plan[0].cpu().numpy(), origin, self._init.vehicle)
+        poses, speeds = subject_to_world(self._headed(plan[0].cpu().numpy()), origin, self._init.vehicle)
         return Trajectory(poses=poses, speeds=speeds)
+
+    def _headed(self, plans: NDArray[np.floating]) -> NDArray[np.floating]:
+        """Subject-frame plans (..., T, 4) with the headings the ``heading`` option asks for."""
+        return plans if self.heading == "model" else motion_headings(plans)
 
     def _post_process(self, inp: PlannerInput, out: PlannerOutput, refined: torch.Tensor | None,
                       origin: NDArray[np.float64]) -> Trajectory | None:
@@ -233,7 +276,7 @@ class LearnedPlanner(Planner):
         assert self._post_pdm is not None and self._init is not None
         t0 = time.perf_counter()
         plans, index, prob = candidate_plans(out, refined, self._post_pdm.cfg)
-        poses, speeds = subject_to_world(plans, origin, self._init.vehicle)
+        poses, speeds = subject_to_world(self._headed(plans), origin, self._init.vehicle)
         self.last_post = self._post_pdm.select(inp, Candidates(poses, speeds, prob, index))
         self.post_ms.append((time.perf_counter() - t0) * 1e3)
         return None if self.last_post is None else self.last_post.trajectory
@@ -288,9 +331,14 @@ def _switch(text: str) -> bool | None:
 
 def _post(text: str) -> str:
     """The ``post`` option: none or pdm."""
+    return _choice("post", text, POST_CHOICES)
+
+
+def _choice(key: str, text: str, choices: tuple[str, ...]) -> str:
+    """A planner option that takes one of ``choices`` (case and spaces ignored)."""
     value = str(text).strip().lower()
-    if value not in POST_CHOICES:
-        raise DiffplanError(f"learned planner option post={text!r} must be one of {', '.join(POST_CHOICES)}")
+    if value not in choices:
+        raise DiffplanError(f"learned planner option {key}={text!r} must be one of {', '.join(choices)}")
     return value
 
 
