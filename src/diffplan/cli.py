@@ -67,7 +67,8 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--option", action="append", help="planner option KEY=VALUE (repeatable)")
     p.add_argument("--controller", choices=("lqr", "perfect"), default="lqr")
     p.add_argument("--types", nargs="+", help="only these scenario types")
-    p.add_argument("--max-scenarios", type=int, default=0)
+    p.add_argument("--max-scenarios", type=int, default=0,
+                   help="at most N scenarios, taken from each recording in turn and spread over scenario types")
     p.add_argument("--max-per-source", type=int, default=0,
                    help="at most N scenarios of each source (spread over scenario types)")
     p.add_argument("--animate", type=int, default=3, help="write rollout GIFs of the N worst scenarios")

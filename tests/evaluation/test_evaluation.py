@@ -160,3 +160,19 @@ def test_per_source_limit_spreads_over_sources_and_types() -> None:
     picked = per_source(many, 3)
     assert [s.metadata.source for s in picked] == ["a"] * 3 + ["b"] * 3
     assert {s.metadata.scenario_type for s in picked[:3]} == {"nominal", "following_lane_with_lead"}
+
+
+def test_max_scenarios_spreads_over_recordings_and_types() -> None:
+    """``evaluate --max-scenarios`` takes scenarios from each recording in turn (a SUMO test set
+    sorted by id would otherwise give the first network's only), each recording's over its types."""
+    from diffplan.evaluation.scenarios import by_recording, spread
+
+    base = scenarios()
+    many = [replace(base[i % 2], id=f"{rec}-{i}", metadata=replace(base[i % 2].metadata, source="sumo", recording=rec))
+            for rec in ("braunschweig_s1000", "cross_s1000", "grid-1001_s1000") for i in range(4)]
+    picked = spread(many, 5, key=by_recording)
+    assert [s.metadata.recording for s in picked] == ["braunschweig_s1000", "cross_s1000", "grid-1001_s1000",
+                                                       "braunschweig_s1000", "cross_s1000"]
+    assert {s.metadata.scenario_type for s in picked[::3]} == {"nominal", "following_lane_with_lead"}
+    assert [s.metadata.source for s in spread(many, 5)] == ["sumo"] * 5  # by source: one group
+    assert [s.id for s in spread(many, 3)] == [s.id for s in spread(many, 3, key=lambda s: s.metadata.source)]

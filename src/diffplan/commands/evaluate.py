@@ -10,7 +10,7 @@ from diffplan.errors import DiffplanError
 from diffplan.evaluation.planners import PlannerSpec, parse_options
 from diffplan.evaluation.report import print_tables, summary, wide_console, write_summary
 from diffplan.evaluation.runner import evaluate, evaluate_scenario
-from diffplan.evaluation.scenarios import load_scenarios, per_source
+from diffplan.evaluation.scenarios import by_recording, load_scenarios, per_source, spread
 from diffplan.evaluation.split import hard_split, read_split, split_data, write_split
 from diffplan.sim.simulator import SimConfig
 
@@ -30,8 +30,8 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
         scenarios = [s for s in scenarios if s.metadata.scenario_type in set(args.types)]
     if args.max_per_source:
         scenarios = per_source(scenarios, args.max_per_source)
-    if args.max_scenarios:
-        scenarios = scenarios[: args.max_scenarios]
+    if args.max_scenarios:  # spread over recordings and types, not the first ones (one network's, of one type)
+        scenarios = spread(scenarios, args.max_scenarios, key=by_recording)
     if not scenarios:
         raise DiffplanError("no closed-loop scenarios to evaluate (check --data, --split and --types)")
     spec = PlannerSpec(args.planner, args.checkpoint, parse_options(args.option or []))
@@ -76,7 +76,7 @@ def split_cmd(args: argparse.Namespace) -> int:
 
 
 def test_split_cmd(args: argparse.Namespace) -> int:
-    from diffplan.evaluation.scenarios import spread, validation_recordings, validation_scenarios
+    from diffplan.evaluation.scenarios import validation_recordings, validation_scenarios
 
     scenarios = validation_scenarios([], args.dataset)
     held = {s.id for s in spread(scenarios, args.exclude_selection)} if args.exclude_selection else set()

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from tqdm import tqdm
@@ -104,14 +104,23 @@ def validation_scenarios(data: Sequence[Path], dataset: Path) -> list[Scenario]:
     return sorted(found, key=lambda s: s.id)
 
 
-def spread(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
-    """Up to ``limit`` scenarios taken from each source in turn, each source's spread over types
-    (``round_robin``): a small fixed subset that no single source or type fills."""
-    by_source = {src: round_robin([s for s in scenarios if s.metadata.source == src], limit)
-                 for src in sorted({s.metadata.source for s in scenarios})}
+def spread(scenarios: Sequence[Scenario], limit: int,
+           key: Callable[[Scenario], str] = lambda s: s.metadata.source) -> list[Scenario]:
+    """Up to ``limit`` scenarios taken from each group (by default each source) in turn, each
+    group's spread over types (``round_robin``): a small fixed subset that no single group or type
+    fills. ``by_recording`` groups by recording instead."""
+    groups: dict[str, list[Scenario]] = {}
+    for s in scenarios:
+        groups.setdefault(key(s), []).append(s)
+    by_group = {g: round_robin(groups[g], limit) for g in sorted(groups)}
     picked: list[Scenario] = []
     while len(picked) < min(limit, len(scenarios)):
-        for src in by_source:
-            if by_source[src] and len(picked) < limit:
-                picked.append(by_source[src].pop(0))
+        for g in by_group:
+            if by_group[g] and len(picked) < limit:
+                picked.append(by_group[g].pop(0))
     return picked
+
+
+def by_recording(scenario: Scenario) -> str:
+    """``spread``'s key for one group per recording (a SUMO network and seed, a log)."""
+    return f"{scenario.metadata.source}:{scenario.metadata.recording}"
