@@ -111,13 +111,13 @@ def test_the_higher_logit_candidate_that_crashes_is_not_driven(case: str) -> Non
         scenario = road_scenario([(0.0, 0.0, 0.0, V0)])
         bad, good = SWERVE, CRUISE
     model = _Scripted([bad, good], [2.0, 0.0], ref_free=bad)
-    plain = LearnedPlanner(model)
+    plain = LearnedPlanner(model, heading="model")  # the scripted plans' own headings, compared below
     inp, traj = first_step(scenario, plain)
     origin = origin_of(inp, plain)
     np.testing.assert_allclose(traj.poses, subject_to_world(bad, origin, plain._init.vehicle)[0],  # type: ignore[union-attr]
                                atol=1e-5)  # the model's float32
 
-    planner = LearnedPlanner(model, post="pdm")
+    planner = LearnedPlanner(model, post="pdm", heading="model")
     inp, traj = first_step(scenario, planner)
     step = planner.last_post
     assert step is not None and not step.emergency_brake
@@ -224,7 +224,7 @@ def test_post_option(run_dir: Path) -> None:
     with pytest.raises(DiffplanError, match=r"option post='bogus' must be one of none, pdm") as info:
         LearnedPlanner.from_checkpoint(str(run_dir), post="bogus")
     assert "\n" not in str(info.value)
-    with pytest.raises(DiffplanError, match=r"known: .*refine, refine_speed_form, post\)"):
+    with pytest.raises(DiffplanError, match=r"known: .*refine, refine_speed_form, post, heading\)"):
         LearnedPlanner.from_checkpoint(str(run_dir), colour="red")
     with pytest.raises(DiffplanError, match="post='pluto'"):
         LearnedPlanner(PlannerModel(CFG), post="pluto")

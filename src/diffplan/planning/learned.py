@@ -16,6 +16,11 @@ one and the refined one are simulated and scored with PDM-Closed's scorer, the b
 0.3 × learned probability is driven, and PDM's emergency brake may replace it; ``last_post`` keeps
 the step's decision.
 
+Headings (option ``heading``, default ``motion``): above 10 m/s a plan's headings are the direction
+in which its positions move, below 5 m/s the model's own, blended in between (``motion_headings``);
+``heading=model`` drives the model's headings throughout. The tracker steers by the headings, and
+an under-trained model's positions and headings disagree (docs/results.md, "Headings from motion").
+
 With a semantic source (M3 / M3*: options ``llm=LLM_RUN`` and ``schedule=NAME``) the model also
 gets F_sem from the frozen LLM behind the complexity-aware scheduler: the LLM runs inside the step
 only when the schedule calls it, otherwise the last (possibly stale) feature is reused, exactly as
@@ -119,12 +124,13 @@ class LearnedPlanner(Planner):
 
     def __init__(self, model: PlannerModel, device: str = "cpu", threads: int = 1,
                  semantic: ScheduledSemantics | None = None, refine: bool | None = None,
-                 post: str = "none", heading: str = "model") -> None:
+                 post: str = "none", heading: str = "motion") -> None:
         """``refine``: None follows the model config, True forces the refinement (with the model's
         weight network, or an untrained one if the model has none), False turns it off. ``post``:
         ``none`` drives the model's best candidate, ``pdm`` PLUTO's post-processed choice.
-        ``heading``: ``model`` drives the headings the model predicts, ``motion`` the ones its
-        positions imply (``motion_headings``), for the driven plan and every post candidate."""
+        ``heading``: ``motion`` (default) the headings the plan's positions imply where it is fast
+        (``motion_headings``), ``model`` the ones the model predicts; for the driven plan and
+        every post candidate."""
         self.post = _post(post)
         self.heading = _choice("heading", heading, HEADING_CHOICES)
         self.model = model.to(device).eval()
@@ -162,7 +168,8 @@ class LearnedPlanner(Planner):
         inference, overriding the model config's: paper, one_sided or route, see
         ``diffplan.model.optimizer.residuals.ResidualConfig``) and ``post`` (none, or pdm: PLUTO's
         rule-based choice among the candidates, see ``diffplan.planning.post_pdm``) and ``heading``
-        (model, or motion: the headings the plan's positions imply, see ``motion_headings``)."""
+        (motion: the headings the plan's positions imply where it is fast, see ``motion_headings``;
+        model: the model's own)."""
         from diffplan.training.checkpoint import load_weights
 
         opts = dict(options)
@@ -172,7 +179,7 @@ class LearnedPlanner(Planner):
         schedule = _option(opts, "schedule", str, None)
         refine = _switch(_option(opts, "refine", str, "auto"))
         post = _post(_option(opts, "post", str, "none"))
-        heading = _choice("heading", _option(opts, "heading", str, "model"), HEADING_CHOICES)
+        heading = _choice("heading", _option(opts, "heading", str, "motion"), HEADING_CHOICES)
         speed_form = _option(opts, "refine_speed_form", str, None)
         if opts:
             raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
