@@ -175,4 +175,8 @@ def test_max_scenarios_spreads_over_recordings_and_types() -> None:
                                                        "braunschweig_s1000", "cross_s1000"]
     assert {s.metadata.scenario_type for s in picked[::3]} == {"nominal", "following_lane_with_lead"}
     assert [s.metadata.source for s in spread(many, 5)] == ["sumo"] * 5  # by source: one group
+    one_each = spread(many, 3, key=by_recording)  # every recording starts at the first type ...
+    assert {s.metadata.scenario_type for s in one_each} == {picked[0].metadata.scenario_type}
+    staggered = spread(many, 3, key=by_recording, stagger=True)  # ... unless staggered
+    assert [s.metadata.scenario_type for s in staggered][:2] == sorted({s.metadata.scenario_type for s in many})
     assert [s.id for s in spread(many, 3)] == [s.id for s in spread(many, 3, key=lambda s: s.metadata.source)]

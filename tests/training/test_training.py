@@ -571,7 +571,7 @@ def test_split_test_leaves_out_the_selection_scenarios_and_evaluate_finds_its_da
     assert main(["evaluate", "--planner", "idm", "--split", str(split), "--max-scenarios", "1", "--animate", "0",
                  "-o", str(out)]) == 0  # no --data: the split names its recordings
     ran = json.loads((out / "summary.json").read_text())["per_scenario"]
-    assert [r["id"] for r in ran] == written["scenario_ids"][:1]
+    assert len(ran) == 1 and ran[0]["id"] in written["scenario_ids"]  # which one: spread (test_evaluation)
     capsys.readouterr()
     assert main(["evaluate", "--planner", "idm", "-o", str(out)]) == 2
     assert "give --data" in capsys.readouterr().err

@@ -31,7 +31,7 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
     if args.max_per_source:
         scenarios = per_source(scenarios, args.max_per_source)
     if args.max_scenarios:  # spread over recordings and types, not the first ones (one network's, of one type)
-        scenarios = spread(scenarios, args.max_scenarios, key=by_recording)
+        scenarios = spread(scenarios, args.max_scenarios, key=by_recording, stagger=True)
     if not scenarios:
         raise DiffplanError("no closed-loop scenarios to evaluate (check --data, --split and --types)")
     spec = PlannerSpec(args.planner, args.checkpoint, parse_options(args.option or []))

@@ -49,14 +49,19 @@ def per_source(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
     return [s for src in sorted(by_source) for s in round_robin(by_source[src], limit)]
 
 
-def round_robin(scenarios: Sequence[Scenario], limit: int) -> list[Scenario]:
-    """Up to ``limit`` scenarios spread over types: one of each type in turn, ids in order."""
+def round_robin(scenarios: Sequence[Scenario], limit: int, first_type: int = 0) -> list[Scenario]:
+    """Up to ``limit`` scenarios spread over types: one of each type in turn (types in sorted
+    order, starting from the ``first_type``-th, cyclically), ids in order."""
     by_type: dict[str, list[Scenario]] = {}
     for s in sorted(scenarios, key=lambda s: s.id):
         by_type.setdefault(s.metadata.scenario_type, []).append(s)
+    types = sorted(by_type)
+    if types:
+        k = first_type % len(types)
+        types = types[k:] + types[:k]
     picked: list[Scenario] = []
     while len(picked) < min(limit, len(scenarios)):
-        for t in sorted(by_type):
+        for t in types:
             if by_type[t] and len(picked) < limit:
                 picked.append(by_type[t].pop(0))
     return picked
@@ -105,14 +110,16 @@ def validation_scenarios(data: Sequence[Path], dataset: Path) -> list[Scenario]:
 
 
 def spread(scenarios: Sequence[Scenario], limit: int,
-           key: Callable[[Scenario], str] = lambda s: s.metadata.source) -> list[Scenario]:
+           key: Callable[[Scenario], str] = lambda s: s.metadata.source, stagger: bool = False) -> list[Scenario]:
     """Up to ``limit`` scenarios taken from each group (by default each source) in turn, each
     group's spread over types (``round_robin``): a small fixed subset that no single group or type
-    fills. ``by_recording`` groups by recording instead."""
+    fills. ``by_recording`` groups by recording instead. ``stagger``: the i-th group's round robin
+    starts at its i-th type, so that a few scenarios per group still cover the types between them
+    (without it every group starts at the alphabetically first)."""
     groups: dict[str, list[Scenario]] = {}
     for s in scenarios:
         groups.setdefault(key(s), []).append(s)
-    by_group = {g: round_robin(groups[g], limit) for g in sorted(groups)}
+    by_group = {g: round_robin(groups[g], limit, i if stagger else 0) for i, g in enumerate(sorted(groups))}
     picked: list[Scenario] = []
     while len(picked) < min(limit, len(scenarios)):
         for g in by_group:
