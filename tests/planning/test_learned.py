@@ -150,6 +150,7 @@ def test_bad_checkpoints_and_options_give_clear_errors(run_dir: Path, tmp_path: 
     with pytest.raises(DiffplanError, match="heading='true' must be one of model, motion"):
         LearnedPlanner.from_checkpoint(str(run_dir), heading="true")
     assert LearnedPlanner.from_checkpoint(str(run_dir), heading="Motion").heading == "motion"
+    assert LearnedPlanner.from_checkpoint(str(run_dir)).heading == "model"  # the default
     with pytest.raises(DiffplanError, match="threads='many'"):
         LearnedPlanner.from_checkpoint(str(run_dir), threads="many")
     with pytest.raises(DiffplanError, match="refine_speed_form='fast': one of paper, one_sided, route"):

@@ -16,10 +16,11 @@ one and the refined one are simulated and scored with PDM-Closed's scorer, the b
 0.3 × learned probability is driven, and PDM's emergency brake may replace it; ``last_post`` keeps
 the step's decision.
 
-Headings (option ``heading``, default ``motion``): above 10 m/s a plan's headings are the direction
-in which its positions move, below 5 m/s the model's own, blended in between (``motion_headings``);
-``heading=model`` drives the model's headings throughout. The tracker steers by the headings, and
-an under-trained model's positions and headings disagree (docs/results.md, "Headings from motion").
+Headings (option ``heading``, default ``model``): ``heading=motion`` turns a plan's headings to
+the direction in which its positions move above 10 m/s, keeps the model's below 5 m/s and blends in
+between (``motion_headings``). The tracker steers by the headings, and an under-trained model's
+positions and headings can disagree: on B's three seeds it is +8.00 CLS-NR, on the demo's 5-epoch
+model it crashes every scenario (docs/results.md, "Headings from motion").
 
 With a semantic source (M3 / M3*: options ``llm=LLM_RUN`` and ``schedule=NAME``) the model also
 gets F_sem from the frozen LLM behind the complexity-aware scheduler: the LLM runs inside the step
@@ -124,12 +125,12 @@ class LearnedPlanner(Planner):
 
     def __init__(self, model: PlannerModel, device: str = "cpu", threads: int = 1,
                  semantic: ScheduledSemantics | None = None, refine: bool | None = None,
-                 post: str = "none", heading: str = "motion") -> None:
+                 post: str = "none", heading: str = "model") -> None:
         """``refine``: None follows the model config, True forces the refinement (with the model's
         weight network, or an untrained one if the model has none), False turns it off. ``post``:
         ``none`` drives the model's best candidate, ``pdm`` PLUTO's post-processed choice.
-        ``heading``: ``motion`` (default) the headings the plan's positions imply where it is fast
-        (``motion_headings``), ``model`` the ones the model predicts; for the driven plan and
+        ``heading``: ``model`` (default) the headings the model predicts, ``motion`` the ones the
+        plan's positions imply where it is fast (``motion_headings``); for the driven plan and
         every post candidate."""
         self.post = _post(post)
         self.heading = _choice("heading", heading, HEADING_CHOICES)
@@ -168,8 +169,8 @@ class LearnedPlanner(Planner):
         inference, overriding the model config's: paper, one_sided or route, see
         ``diffplan.model.optimizer.residuals.ResidualConfig``) and ``post`` (none, or pdm: PLUTO's
         rule-based choice among the candidates, see ``diffplan.planning.post_pdm``) and ``heading``
-        (motion: the headings the plan's positions imply where it is fast, see ``motion_headings``;
-        model: the model's own)."""
+        (model: the model's own; motion: the ones the plan's positions imply where it is fast, see
+        ``motion_headings``)."""
         from diffplan.training.checkpoint import load_weights
 
         opts = dict(options)
@@ -179,7 +180,7 @@ class LearnedPlanner(Planner):
         schedule = _option(opts, "schedule", str, None)
         refine = _switch(_option(opts, "refine", str, "auto"))
         post = _post(_option(opts, "post", str, "none"))
-        heading = _choice("heading", _option(opts, "heading", str, "motion"), HEADING_CHOICES)
+        heading = _choice("heading", _option(opts, "heading", str, "model"), HEADING_CHOICES)
         speed_form = _option(opts, "refine_speed_form", str, None)
         if opts:
             raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
