@@ -92,7 +92,8 @@ def motion_headings(traj: NDArray[np.floating], blend: tuple[float, float] = MOT
     disagree: on a motorway its positions return to the lane while its headings keep pointing
     0.3° off it. The tracker (nuPlan's LQR, started at the ego's own pose) steers by the
     headings' curvature alone, so the ego drifts out of the lane. At low speed the positions'
-    jitter (0.05–0.3 m between steps) swamps a step of a few decimetres, and there the model's
+    jitter (0.27 m between a traced plan's 0.5 s and 1 s points) swamps a step of a few
+    decimetres, and there the model's
     headings are the better ones (taking the motion's at 1 m/s and above drove 8 of 8 SinD
     scenarios off the road). The centre's direction of motion is ahead of a no-slip heading by
     the slip angle asin(d·κ) on a curve (0.06 rad at a 25 m radius); the curvature it gives the
@@ -132,7 +133,7 @@ class LearnedPlanner(Planner):
         ``heading``: ``model`` (default) the headings the model predicts, ``motion`` the ones the
         plan's positions imply where it is fast (``motion_headings``); for the driven plan and
         every post candidate."""
-        self.post = _post(post)
+        self.post = _choice("post", post, POST_CHOICES)
         self.heading = _choice("heading", heading, HEADING_CHOICES)
         self.model = model.to(device).eval()
         self.refinement = _refinement(model, refine)
@@ -179,7 +180,7 @@ class LearnedPlanner(Planner):
         llm = _option(opts, "llm", str, None)
         schedule = _option(opts, "schedule", str, None)
         refine = _switch(_option(opts, "refine", str, "auto"))
-        post = _post(_option(opts, "post", str, "none"))
+        post = _choice("post", _option(opts, "post", str, "none"), POST_CHOICES)
         heading = _choice("heading", _option(opts, "heading", str, "model"), HEADING_CHOICES)
         speed_form = _option(opts, "refine_speed_form", str, None)
         if opts:
@@ -335,11 +336,6 @@ def _switch(text: str) -> bool | None:
     if value in ("false", "off", "0", "no"):
         return False
     raise DiffplanError(f"learned planner option refine={text!r} must be auto, true or false")
-
-
-def _post(text: str) -> str:
-    """The ``post`` option: none or pdm."""
-    return _choice("post", text, POST_CHOICES)
 
 
 def _choice(key: str, text: str, choices: tuple[str, ...]) -> str:
