@@ -3,7 +3,8 @@
 ``tiny`` trains on two CPU cores in minutes; ``paper`` has PLUTO's sizes (SPEC §6); ``plantf-tiny``
 and ``plantf`` are the PlanTF baseline (``architecture`` plantf) at those two scales, and
 ``diffusion-tiny`` / ``diffusion`` the Diffusion Planner baseline (``architecture`` diffusion) at
-``tiny``'s and at its paper's sizes. The config round-trips through JSON (it is stored next to every
+``tiny``'s and at its paper's sizes, ``urbandriver-tiny`` / ``urbandriver`` the UrbanDriver baseline
+(``architecture`` urbandriver). The config round-trips through JSON (it is stored next to every
 checkpoint) and nests the ``FeatureConfig`` the model was trained with, so a planner rebuilds
 exactly the features its weights expect, and the ``LMConfig`` of the differentiable refinement (M2,
 SPEC §7; ``refine_lm.<name>`` overrides).
@@ -30,9 +31,10 @@ REFINE_ABLATIONS = ("R0", "R1", "R2", "R3")
 REFINE_CONTEXTS = ("constant", "ego")
 #: architecture: "pluto" = the PLUTO-style planner (planner_model), "plantf" = PlanTF's plain
 #: Transformer with one multi-modal planning head on the ego token (model.plantf), "diffusion" = Diffusion
-#: Planner's DiT that denoises the ego's and the neighbours' futures jointly (model.diffusion_planner);
-#: docs/baselines.md
-ARCHITECTURES = ("pluto", "plantf", "diffusion")
+#: Planner's DiT that denoises the ego's and the neighbours' futures jointly (model.diffusion_planner),
+#: "urbandriver" = UrbanDriver's vectorised policy (PointNet subgraphs, one attention layer from the ego),
+#: trained closed loop through a differentiable ego rollout (model.urbandriver); docs/baselines.md
+ARCHITECTURES = ("pluto", "plantf", "diffusion", "urbandriver")
 #: what makes a PlanTF of any size (planTF config/model/planTF.yaml: state_dropout 0.75); the
 #: ``plantf*`` presets and the baselines table's PlanTF row apply it to a PLUTO-sized config.
 #: PlanTF has no decoder layers: 1 is the least the field allows (the checkpoint loader's parameter
@@ -41,6 +43,14 @@ PLANTF_OVERRIDES: dict[str, Any] = {"architecture": "plantf", "ego_state_dropout
 #: what makes a Diffusion Planner of any size: one plan per call (its sampler draws one sample, so one
 #: mode). Its decoder_layers are DiT blocks (Diffusion-Planner train_predictor.py: decoder_depth 3)
 DIFFUSION_OVERRIDES: dict[str, Any] = {"architecture": "diffusion", "num_modes": 1}
+#: what makes an UrbanDriver of any size (l5kit planning/vectorized): one plan (one mode), 3 PointNet
+#: subgraph layers (open_loop_model.py _subgraph_layers), a global-head MLP 4·D wide (global_graph.py
+#: MultiheadAttentionGlobalHead), no dropout (examples/urban_driver/config.yaml global_head_dropout 0.0).
+#: Its one global attention layer is not a decoder stack: decoder_layers 1, the least the field allows
+URBANDRIVER_OVERRIDES: dict[str, Any] = {"architecture": "urbandriver", "num_modes": 1, "encoder_layers": 3,
+                                         "decoder_layers": 1, "mlp_ratio": 4, "dropout": 0.0, "drop_path": 0.0}
+#: the unroll of the tiny preset and of the baselines table's row (l5kit's 11 costs 12 policy calls a step)
+URBANDRIVER_TINY_UNROLL = 3
 _NESTED = ("features", "refine_lm")
 #: [low, high] of every number of PlannerModelConfig. The highs are far beyond PLUTO's sizes (D 128,
 #: 4 + 4 layers, 12 modes) yet keep a model within a few GB: a checkpoint's config is bounded before
@@ -52,6 +62,7 @@ SIZE_BOUNDS: dict[str, tuple[float, float]] = {
     "light_states": (1, 64), "position_scale": (1e-6, 1e6), "speed_scale": (1e-6, 1e6), "semantic_dim": (0, 16384),
     "refine_grad_bound": (0.0, 1e6), "refine_hold_heading_below": (0.0, 1e3),
     "diffusion_steps": (2, 100), "diffusion_neighbors": (0, 1024), "diffusion_seed": (0, 2**31 - 1),
+    "urbandriver_unroll": (0, 399), "urbandriver_warmup": (0, 399), "urbandriver_discount": (0.0, 1.0),
 }
 _KIND_NAMES = {bool: "true or false", str: "a string", int: "an integer", float: "a finite number"}
 
@@ -95,6 +106,16 @@ class PlannerModelConfig:
     diffusion_steps: int = 10
     diffusion_neighbors: int = 10
     diffusion_seed: int = 0
+    # architecture urbandriver only (model.urbandriver, l5kit VectorizedUnrollModel): policy calls after the
+    # first in a training step, each from where the previous call's first step moved the ego (0 = open-loop
+    # training, l5kit's VectorizedModel; 11 = examples/urban_driver/config.yaml's future_num_frames 12), how
+    # many leading calls only drive (no loss, no gradient: warmup_num_frames), the discount γ^(k - warm-up)
+    # of call k's loss (discount_factor 0.8), and whether the gradient is cut between calls (detach_unroll;
+    # false = back-propagation through time, the paper's UrbanDriver)
+    urbandriver_unroll: int = 11
+    urbandriver_warmup: int = 0
+    urbandriver_discount: float = 0.8
+    urbandriver_detach: bool = False
     features: FeatureConfig = field(default_factory=FeatureConfig)
     refine_lm: LMConfig = field(default_factory=LMConfig)
 
@@ -151,6 +172,8 @@ class PlannerModelConfig:
                 raise DataError("PlannerModelConfig", f"refine_lm.{name}", getattr(lm, name), "out of range")
         if self.architecture == "diffusion":
             self._check_diffusion()
+        if self.architecture == "urbandriver":
+            self._check_urbandriver()
 
     def _check_diffusion(self) -> None:
         """What a Diffusion Planner needs of the shared fields: one mode (one sample per call) and no
@@ -161,6 +184,20 @@ class PlannerModelConfig:
         if self.diffusion_neighbors > self.features.num_agents:
             raise DataError("PlannerModelConfig", "diffusion_neighbors", self.diffusion_neighbors,
                             f"must be at most features.num_agents={self.features.num_agents}")
+
+    def _check_urbandriver(self) -> None:
+        """What an UrbanDriver needs: one mode (one plan per call), an unroll that stays within the expert's
+        future (call k is supervised by the expert's steps k + 1 .. T) and a loss on at least one call."""
+        if self.num_modes != 1:
+            raise DataError("PlannerModelConfig", "num_modes", self.num_modes,
+                            "architecture urbandriver plans one trajectory per call: num_modes must be 1")
+        if self.urbandriver_unroll >= self.features.future_steps:
+            raise DataError("PlannerModelConfig", "urbandriver_unroll", self.urbandriver_unroll,
+                            f"must be below features.future_steps={self.features.future_steps}")
+        if self.urbandriver_warmup > self.urbandriver_unroll:
+            raise DataError("PlannerModelConfig", "urbandriver_warmup", self.urbandriver_warmup,
+                            f"must be at most urbandriver_unroll={self.urbandriver_unroll} "
+                            "(a later call must have a loss)")
 
     @property
     def ref_length(self) -> float:
@@ -270,6 +307,13 @@ PRESETS["diffusion-tiny"] = PRESETS["tiny"].with_overrides(DIFFUSION_OVERRIDES, 
 PRESETS["diffusion"] = PRESETS["paper"].with_overrides(
     {**DIFFUSION_OVERRIDES, "dim": 192, "heads": 6, "encoder_layers": 3, "decoder_layers": 3, "drop_path": 0.1,
      "dropout": 0.1}, "PRESETS[diffusion]")
+# UrbanDriver at ``tiny``'s width, unrolled for URBANDRIVER_TINY_UNROLL calls so a training step costs about
+# what PlanTF's tiny one does on two CPU cores, and at l5kit's sizes (open_loop_model.py: _d_local =
+# _d_global = 256; global_graph.py: nhead 8; config.yaml: 12 unrolled frames, no warm-up)
+PRESETS["urbandriver-tiny"] = PRESETS["tiny"].with_overrides(
+    {**URBANDRIVER_OVERRIDES, "urbandriver_unroll": URBANDRIVER_TINY_UNROLL}, "PRESETS[urbandriver-tiny]")
+PRESETS["urbandriver"] = PRESETS["paper"].with_overrides({**URBANDRIVER_OVERRIDES, "dim": 256, "heads": 8},
+                                                         "PRESETS[urbandriver]")
 
 
 def preset(name: str) -> PlannerModelConfig:

@@ -38,7 +38,7 @@ from torch import Tensor, nn
 
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.config import PlannerModelConfig
-from diffplan.model.planner_model import DropPath, PlannerOutput, SceneEncoding, agent_pose
+from diffplan.model.planner_model import DropPath, PlannerOutput, SceneEncoding, agent_pose, speeds_from_positions
 from diffplan.scenario.datatypes import DT
 
 BETA_MIN, BETA_MAX = 0.1, 20.0  #: the linear VP-SDE's β(t) (sde.py VPSDE_linear, NoiseScheduleVP 'linear')
@@ -432,9 +432,7 @@ def plan_from_states(ego: Tensor, dt: float = DT) -> Tensor:
     from the previous position (the current one: the origin) over ``dt``, as nuPlan's
     transform_predictions_to_states derives velocities from the positions."""
     xy, heading = denormalise_state(ego)
-    prev = torch.cat([torch.zeros_like(xy[:, :1]), xy[:, :-1]], dim=1)
-    speed = torch.linalg.norm(xy - prev, dim=-1) / dt
-    return torch.cat([xy, heading.unsqueeze(-1), speed.unsqueeze(-1)], dim=-1)
+    return torch.cat([xy, heading.unsqueeze(-1), speeds_from_positions(xy, dt).unsqueeze(-1)], dim=-1)
 
 
 def agent_predictions(denoised: Tensor, exists: Tensor, batch: PlanningBatch) -> Tensor:

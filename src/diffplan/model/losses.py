@@ -15,6 +15,10 @@ reference-free trajectory is its best mode).
 A ``DiffusionOutput`` (Diffusion Planner) is trained by its denoising loss instead
 (``denoising_losses``): the squared error of the denoised x̂_0 to the clean futures in the
 normalised state space, the ego's as L_plan and the neighbours' as L_pred.
+
+An ``UrbanDriverOutput`` is trained by its unrolled imitation loss (``unroll_losses``): l5kit's L1
+on (x, y, θ) with x and y in units of the per-step target scale, every call of the rollout against
+the expert in that call's frame, weighted by its discount.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ from torch import Tensor
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.diffusion_planner import DiffusionOutput
 from diffplan.model.planner_model import PlannerOutput
+from diffplan.model.urbandriver.network import target_scale
+from diffplan.model.urbandriver.planner import UrbanDriverOutput
 from diffplan.scenario.datatypes import DT
 
 
@@ -229,11 +235,33 @@ def denoising_losses(out: DiffusionOutput, batch: PlanningBatch, weights: LossWe
     return LossOutput(total=total, plan=plan, cls=zero, pred=pred, ref_free=zero, cost=zero, targets=targets)
 
 
+def unroll_losses(out: UrbanDriverOutput, batch: PlanningBatch, weights: LossWeights = LossWeights()) -> LossOutput:
+    """UrbanDriver's imitation loss over its rollout (l5kit closed_loop_model.py / open_loop_model.py with
+    criterion L1Loss, weights_scaling (1, 1, 1)): |plan - expert| per call k, step t and channel, x and y
+    divided by the step's target scale (``target_scale``), θ as a wrapped difference in rad, times the
+    step's validity and the call's weight; the mean over all B·(K + 1)·T·3 entries (l5kit's torch.mean,
+    padding included). With one call (K = 0, or in evaluation) it is l5kit's open-loop loss; L_plan."""
+    diff = out.rollout - out.rollout_target  # (B, K + 1, T, 3)
+    scale = target_scale(diff.shape[2]).to(diff)
+    dtheta = torch.remainder(diff[..., 2:3] + math.pi, 2 * math.pi) - math.pi
+    err = torch.cat([diff[..., 0:2] / scale, dtheta], dim=-1).abs()
+    w = out.rollout_valid.to(err.dtype) * out.rollout_weight.to(err.dtype)[None, :, None]
+    plan = (err * w.unsqueeze(-1)).mean()
+    zero = plan * 0.0
+    zeros = w.new_zeros(w.shape[0])
+    targets = Targets(line=torch.zeros_like(out.best_index), mode=torch.zeros_like(out.best_index),
+                      valid=batch.ego_future_valid.any(-1), s=zeros, d=zeros)
+    return LossOutput(total=weights.imi * plan, plan=plan, cls=zero, pred=zero, ref_free=zero, cost=zero,
+                      targets=targets)
+
+
 def compute_losses(out: PlannerOutput, batch: PlanningBatch, num_modes: int, ref_length: float,
                    weights: LossWeights = LossWeights(), refine: RefineHook | None = None) -> LossOutput:
     """All planner losses for one batch (``batch`` already sanitised, as the model sees it)."""
     if isinstance(out, DiffusionOutput):  # no refinement (the config refuses refine for it)
         return denoising_losses(out, batch, weights)
+    if isinstance(out, UrbanDriverOutput):  # nor here
+        return unroll_losses(out, batch, weights)
     anchored = out.target_rule == "reference"
     targets = select_targets(batch, num_modes, ref_length) if anchored else winner_targets(out, batch)
     b = batch.batch_size

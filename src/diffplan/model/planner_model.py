@@ -31,11 +31,13 @@ from torch import Tensor, nn
 from diffplan.errors import DataError
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.config import PlannerModelConfig
+from diffplan.scenario.datatypes import DT
 
 if TYPE_CHECKING:
     from diffplan.model.diffusion_planner import DiffusionPlanner
     from diffplan.model.optimizer.from_batch import BatchRefiner
     from diffplan.model.plantf import PlanTF
+    from diffplan.model.urbandriver import UrbanDriver
 
 INVALID_SCORE = -1e6  #: score of a query on a padded reference line (finite, so softmax/CE stay finite)
 TOKEN_TYPES = 4  # ego, agent, lane, crosswalk
@@ -261,6 +263,14 @@ def agent_futures(raw: Tensor, batch: PlanningBatch, cfg: PlannerModelConfig) ->
     return torch.cat([xy, theta.unsqueeze(-1)], dim=-1)
 
 
+def speeds_from_positions(xy: Tensor, dt: float = DT) -> Tensor:
+    """A plan's positions (B, T, 2) at steps 1..T -> speeds (B, T): the distance from the previous
+    position (before the first: the origin, where the subject is now) over ``dt``, as nuPlan's
+    transform_predictions_to_states derives velocities (for planners that predict no speed)."""
+    prev = torch.cat([torch.zeros_like(xy[:, :1]), xy[:, :-1]], dim=1)
+    return torch.linalg.norm(xy - prev, dim=-1) / dt
+
+
 def agent_pose(hist: Tensor, valid: Tensor) -> Tensor:
     """(B, A, H, 7), (B, A, H) -> (B, A, 3) x, y, heading at each agent's latest real step."""
     h = hist.shape[2]
@@ -470,14 +480,16 @@ class PlanningDecoder(nn.Module):
 # ----------------------------------------------------------------------------- the model
 class PlannerModel(nn.Module):
     """The planner ``cfg.architecture`` names: PLUTO's (this file), PlanTF's (``model.plantf``, held
-    as ``self.plantf``) or Diffusion Planner's (``model.diffusion_planner``, held as
-    ``self.diffusion``); ``encode`` and ``decode`` go to the one held."""
+    as ``self.plantf``), Diffusion Planner's (``model.diffusion_planner``, held as ``self.diffusion``)
+    or UrbanDriver's (``model.urbandriver``, held as ``self.urbandriver``); ``encode`` and ``decode``
+    go to the one held."""
 
     def __init__(self, cfg: PlannerModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
         self.plantf: PlanTF | None = None
         self.diffusion: DiffusionPlanner | None = None
+        self.urbandriver: UrbanDriver | None = None
         self.refinement: BatchRefiner | None = None  # M2's, built last (below); PlanTF and Diffusion Planner have none
         if cfg.architecture == "plantf":  # a lazy import: plantf builds on this file's blocks
             from diffplan.model.plantf import PlanTF
@@ -489,6 +501,11 @@ class PlannerModel(nn.Module):
             from diffplan.model.diffusion_planner import DiffusionPlanner
 
             self.diffusion = DiffusionPlanner(cfg)
+            return
+        if cfg.architecture == "urbandriver":  # initialised as l5kit's (urbandriver.network)
+            from diffplan.model.urbandriver import UrbanDriver
+
+            self.urbandriver = UrbanDriver(cfg)
             return
         d = cfg.dim
         self.ego_encoder = EgoEncoder(cfg)
@@ -517,6 +534,8 @@ class PlannerModel(nn.Module):
             return self.plantf.encode(batch)
         if self.diffusion is not None:
             return self.diffusion.encode(batch)
+        if self.urbandriver is not None:
+            return self.urbandriver.encode(batch)
         b = batch.batch_size
         a_pose = agent_pose(batch.agent_history, batch.agent_valid)  # (B, A, 3)
         l_pose = lane_pose(batch.lane_points)  # (B, L, 3)
@@ -550,6 +569,8 @@ class PlannerModel(nn.Module):
             return self.plantf.decode(batch, scene)
         if self.diffusion is not None:  # nor here
             return self.diffusion.decode(batch, scene)
+        if self.urbandriver is not None:  # nor here; in training it unrolls the policy (model.urbandriver.planner)
+            return self.urbandriver.decode(batch, scene)
         b, m = batch.batch_size, self.cfg.num_modes
         steps = self.cfg.features.future_steps
         valid = batch.ref_valid & batch.ref_point_valid.any(-1)  # (B, R)

@@ -296,7 +296,11 @@ def min_parameters(cfg: PlannerModelConfig) -> int:
     """A lower bound on the parameter count of ``PlannerModel(cfg)`` (attention and MLP matrices of
     every layer, the Fourier embeddings and the semantic projection; the real count is 2-9x this).
     PlanTF (``architecture`` plantf) has no decoder: its ``decoder_layers`` build nothing. Diffusion
-    Planner's decoder layers are DiT blocks and it has no Fourier embedding."""
+    Planner's decoder layers are DiT blocks and it has no Fourier embedding. UrbanDriver's encoder layers
+    are PointNet layers (3·D² each), its one attention layer holds 4·D² and its head's middle layer
+    (r·D)², with no Fourier embedding."""
+    if cfg.architecture == "urbandriver":
+        return (3 * cfg.encoder_layers + 4) * cfg.dim**2 + (cfg.mlp_ratio * cfg.dim) ** 2
     layers = cfg.encoder_layers + (cfg.decoder_layers if cfg.architecture != "plantf" else 0)
     fourier = 12 * cfg.fourier_bands * cfg.dim if cfg.architecture != "diffusion" else 0
     return layers * (4 + 2 * cfg.mlp_ratio) * cfg.dim**2 + fourier + cfg.semantic_dim * cfg.dim
