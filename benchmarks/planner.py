@@ -1,7 +1,8 @@
-"""Planner benchmark: every learned preset side by side (PLUTO-style tiny and paper, PlanTF and
-Diffusion Planner at tiny and paper size): parameters, training throughput, training time to a
-budget, closed-loop step latency (Diffusion Planner's: its DPM-Solver++ sampling, ``diffusion_steps``
-+ 1 DiT calls per step).
+"""Planner benchmark: every learned preset side by side (PLUTO-style tiny and paper, PlanTF,
+Diffusion Planner and UrbanDriver at tiny and paper size): parameters, training throughput, training
+time to a budget, closed-loop step latency (Diffusion Planner's: its DPM-Solver++ sampling,
+``diffusion_steps`` + 1 DiT calls per step; UrbanDriver's training step: its closed-loop unroll,
+``urbandriver_unroll`` + 1 policy calls).
 
     python benchmarks/planner.py [--quick] [--run RUN_DIR] [--budget-samples N]
 
@@ -40,7 +41,8 @@ from diffplan.sim.simulator import SimConfig, run_scenario
 from diffplan.training.module import parameter_groups
 
 #: the learned planner presets, in the order they are reported
-PRESET_NAMES = ("tiny", "paper", "plantf-tiny", "plantf", "diffusion-tiny", "diffusion")
+PRESET_NAMES = ("tiny", "paper", "plantf-tiny", "plantf", "diffusion-tiny", "diffusion", "urbandriver-tiny",
+                "urbandriver")
 #: the standard training budget in samples seen: 5 epochs of the full real training split's 38,065
 #: samples (training.module.TRAIN_PRESETS["standard"])
 STANDARD_BUDGET_SAMPLES = 5 * 38_065

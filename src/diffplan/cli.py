@@ -14,7 +14,8 @@ from diffplan.evaluation.planners import PLANNERS
 PLANNER_NAMES = tuple(PLANNERS)
 #: ``diffplan train --preset``: the names of both model.config.PRESETS and training.module.TRAIN_PRESETS
 #: (listed here so that the CLI starts without importing torch; tests/test_cli.py checks they agree)
-TRAINING_PRESETS = ("tiny", "standard", "paper", "plantf-tiny", "plantf", "diffusion-tiny", "diffusion")
+TRAINING_PRESETS = ("tiny", "standard", "paper", "plantf-tiny", "plantf", "diffusion-tiny", "diffusion",
+                    "urbandriver-tiny", "urbandriver")
 
 
 def _data_parser(sub: argparse._SubParsersAction) -> None:
@@ -109,7 +110,7 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
 def _train_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the learned planner on a feature cache")
     p.add_argument("--preset", choices=TRAINING_PRESETS, default="tiny",
-                   help="the network and its training budget (plantf-*, diffusion-*: the baselines)")
+                   help="the network and its training budget (plantf-*, diffusion-*, urbandriver-*: the baselines)")
     p.add_argument("--data", type=Path, required=True, help="feature cache from `diffplan dataset build`")
     p.add_argument("-o", "--output", type=Path, required=True, help="run directory")
     p.add_argument("--epochs", type=int)

@@ -1,6 +1,6 @@
 """The baselines table (issue 18): the paper's rows in its order, PlanTF, PLUTO with and without its
-post-processing, the AsyncDriver-style row, Diffusion Planner, the absent rows with their reasons,
-and the score's bootstrap interval over scenarios."""
+post-processing, the AsyncDriver-style row, Diffusion Planner, UrbanDriver, the absent row with its
+reason, and the score's bootstrap interval over scenarios."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from diffplan.evaluation.stats import bootstrap_mean
 from diffplan.experiments.cells import ASYNCDRIVER_SCHEDULE, DIFFUSION_PERTURB_PROB, FULL, TABLES, Cell, table_cells
 from diffplan.experiments.runner import Outcome, outcome_summary, summarize
 from diffplan.experiments.tables import COLUMNS, collect, score_interval, write_table
-from diffplan.model.config import preset
+from diffplan.model.config import URBANDRIVER_TINY_UNROLL, preset
 from diffplan.model.planner_model import PlannerModel
 from diffplan.model.semantics.encoder import FEATURE_DIM
 from diffplan.model.semantics.scheduler import SCHEDULES
@@ -24,7 +24,7 @@ PAPER = [("IDM", 56.16, 62.26), ("GC-PGP", 47.02, 44.29), ("UrbanDriver", 51.67,
          ("PDM-Closed", 64.18, 62.26), ("PlanTF", 72.56, 60.34), ("PLUTO w/o refine", 74.26, 60.91),
          ("AsyncDriver", 74.27, 64.89), ("Diffusion Planner", 75.47, 68.50), ("PLUTO", 80.82, 76.88),
          ("Ours", 83.63, 78.29)]
-ABSENT = {"GC-PGP", "UrbanDriver"}
+ABSENT = {"GC-PGP"}
 
 
 def _cells(seeds: int = 1) -> dict[str, Cell]:
@@ -41,7 +41,7 @@ def test_the_papers_rows_in_its_order_with_its_numbers() -> None:
     assert not ABSENT & {c.variant for c in cells}
     learned = [c for c in cells if c.trained]
     assert {c.variant for c in learned} == {"PlanTF", "PLUTO w/o refine", "AsyncDriver", "Diffusion Planner", "PLUTO",
-                                            "Ours"}
+                                            "UrbanDriver", "Ours"}
     assert all(c.modes == ("nonreactive", "reactive") for c in cells)
     # 3 seeds each, and the M-variants' training budget (the profile's settings, the tiny preset)
     for variant in {c.variant for c in learned}:
@@ -77,6 +77,20 @@ def test_diffusion_planner_row_trains_its_network_on_the_unaugmented_data() -> N
                                                                                    tiny.decoder_layers)
     assert train_cfg.perturb_prob == 0.5 and train_cfg.epochs == dict(FULL.train)["epochs"]
     assert PlannerModel(model_cfg).diffusion is not None
+
+
+def test_urbandriver_row_trains_the_tiny_presets_network_closed_loop() -> None:
+    urban, m0 = _cells()["UrbanDriver"], table_cells("components", 1)[0]
+    assert urban.data == m0.data and urban.llm is None and urban.options == ()
+    train = dict(urban.train)
+    assert (train["architecture"], train["num_modes"], train["urbandriver_unroll"]) == ("urbandriver", 1,
+                                                                                       URBANDRIVER_TINY_UNROLL)
+    assert "perturb_prob" not in train  # l5kit perturbs only its open-loop model's samples
+    model_cfg, train_cfg = apply_overrides(preset(urban.preset), TRAIN_PRESETS[urban.preset],
+                                           urban.training_overrides())
+    assert model_cfg == preset("urbandriver-tiny") and model_cfg.urbandriver_unroll > 0
+    assert train_cfg.perturb_prob == 0.0 and train_cfg.epochs == dict(FULL.train)["epochs"]
+    assert PlannerModel(model_cfg).urbandriver is not None
 
 
 def test_pluto_with_and_without_post_processing_share_one_model() -> None:
@@ -120,7 +134,7 @@ def test_absent_rows_and_the_bootstrap_interval_in_the_table(tmp_path: Path) -> 
     ci = score_interval(rows[("PlanTF", "reactive")])
     assert ci == bootstrap_mean([0.75, 0.5, 0.5]) and ci is not None and ci.n == 3
     assert ci.mean == pytest.approx(175 / 3) and ci.low < ci.mean < ci.high
-    assert score_interval(rows[("UrbanDriver", "reactive")]) is None
+    assert score_interval(rows[("GC-PGP", "reactive")]) is None
     # a summary without per-scenario scores: no interval rather than one over some seeds
     old = {k: v for k, v in summaries[1].items() if k != "scenario_scores"}
     mixed = [Outcome(c, m, f"k{c.seed}{m}", old if c.seed else summaries[0], None, False)
@@ -130,9 +144,10 @@ def test_absent_rows_and_the_bootstrap_interval_in_the_table(tmp_path: Path) -> 
                      {"profile": "test", "seeds": 2, "machine": {"cpu": "x", "cores": 2}}).read_text()
     line = next(ln for ln in md.splitlines() if ln.startswith("| PlanTF"))
     assert [c.strip() for c in line.split("|")[3:5]] == ["58.33 ± 0.00", f"[{ci.low:.2f}, {ci.high:.2f}]"]
-    ud = [ln for ln in md.splitlines() if ln.startswith("| UrbanDriver")]
-    assert len(ud) == 2 and all("absent: not built yet" in ln for ln in ud)
-    assert [[c.strip() for c in ln.split("|")][-3:-1] for ln in ud] == [["-", "51.67"], ["-", "49.06"]]
-    assert all(ln.split("|")[3].strip() == "-" for ln in ud)  # no score of ours
-    dp = [ln for ln in md.splitlines() if ln.startswith("| Diffusion Planner")]
-    assert len(dp) == 2 and not any("absent" in ln for ln in dp)  # a real row (no outcome in this test)
+    pgp = [ln for ln in md.splitlines() if ln.startswith("| GC-PGP")]
+    assert len(pgp) == 2 and all("absent: not built: PGP" in ln for ln in pgp)
+    assert [[c.strip() for c in ln.split("|")][-3:-1] for ln in pgp] == [["-", "47.02"], ["-", "44.29"]]
+    assert all(ln.split("|")[3].strip() == "-" for ln in pgp)  # no score of ours
+    for name in ("Diffusion Planner", "UrbanDriver"):  # real rows (no outcome in this test)
+        real = [ln for ln in md.splitlines() if ln.startswith(f"| {name}")]
+        assert len(real) == 2 and not any("absent" in ln for ln in real)

@@ -1,6 +1,6 @@
 """End to end on generated SUMO traffic: a tiny ``baselines`` run (rule-based rows, PlanTF, PLUTO
 with and without post-processing, AsyncDriver-style and M3 with their LLM stage, Diffusion
-Planner), then resume:
+Planner, UrbanDriver), then resume:
 finished cells are skipped, a corrupted result is recomputed, and a recomputation in worker
 processes gives the same per-scenario results."""
 
@@ -39,7 +39,7 @@ def test_baselines_end_to_end_and_resume(sumo: Path, tmp_path: Path) -> None:
     out = tmp_path / "exp"
     lines: list[str] = []
     first = run_experiment("baselines", [sumo], out, seeds=1, progress=False, log=lines.append, profile=PROFILE)
-    assert first.computed == 18 and first.reused == 0  # 9 rows with a planner x 2 modes
+    assert first.computed == 20 and first.reused == 0  # 10 rows with a planner x 2 modes
     split = json.loads((out / "benchmark" / "test_split.json").read_text())
     assert len(split["scenario_ids"]) == 1 and all(i.startswith("cross_s1") for i in split["scenario_ids"])
     rows = json.loads((out / "baselines.json").read_text())["rows"]
@@ -50,7 +50,7 @@ def test_baselines_end_to_end_and_resume(sumo: Path, tmp_path: Path) -> None:
     # log replay in non-reactive mode drives the expert's own future: nothing can be at fault
     assert by[("Log replay", "nonreactive")]["metrics"]["no_ego_at_fault_collisions"] == [100.0]
     assert all(r["num_scenarios"] == [1] and 0.0 <= r["score"]["mean"] <= 100.0 for r in rows if not r["absent"])
-    assert {r["variant"] for r in rows if r["absent"]} == {"GC-PGP", "UrbanDriver"}
+    assert {r["variant"] for r in rows if r["absent"]} == {"GC-PGP"}
     assert by[("Ours", "reactive")]["train_samples"][0] > 0
     ci = by[("PlanTF", "reactive")]["score"]["ci95"]  # over the one test scenario: a point
     assert ci["n"] == 1 and ci["low"] == ci["high"] == pytest.approx(by[("PlanTF", "reactive")]["score"]["mean"])
@@ -64,7 +64,7 @@ def test_baselines_end_to_end_and_resume(sumo: Path, tmp_path: Path) -> None:
     assert "| IDM | rule-based |" in md and "56.16" in md
 
     again = run_experiment("baselines", [sumo], out, seeds=1, progress=False, log=lines.append, profile=PROFILE)
-    assert again.computed == 0 and again.reused == 18
+    assert again.computed == 0 and again.reused == 20
     assert [o.summary for o in again.outcomes] == [o.summary for o in first.outcomes]
 
     # both IDM results corrupted: two evaluation tasks, run in two worker processes
@@ -74,7 +74,7 @@ def test_baselines_end_to_end_and_resume(sumo: Path, tmp_path: Path) -> None:
         p.write_text(p.read_text()[:100])
     third = run_experiment("baselines", [sumo], out, seeds=1, workers=2, progress=False, log=lines.append,
                            profile=PROFILE)
-    assert third.computed == 2 and third.reused == 16
+    assert third.computed == 2 and third.reused == 18
     assert any("unreadable" in ln for ln in lines)
     after = [json.loads(p.read_text())["payload"]["results"] for p in paths]
     strip = ("planner_ms_p50", "planner_ms_p99", "planner_ms_mean")  # timings differ, outcomes must not

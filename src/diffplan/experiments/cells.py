@@ -14,9 +14,9 @@ the paper's own numbers (nuPlan Hard20) for the side column. The paper's ablatio
 The baselines table's learned rows are recipes of our stack (``BASELINE_RECIPES``; facts and file
 references in docs/baselines.md): PlanTF (``architecture`` plantf), PLUTO with and without its
 post-processing (our M0 with and without ``post=pdm``), AsyncDriver-style (M3 without the
-refinement, with a fixed-interval LLM schedule), Diffusion Planner (``architecture`` diffusion)
-and ours (M3). Rows we do not have are ``absent``:
-they keep their paper numbers and their reason, and get no cell.
+refinement, with a fixed-interval LLM schedule), Diffusion Planner (``architecture`` diffusion),
+UrbanDriver (``architecture`` urbandriver, trained closed loop through its unroll) and ours (M3).
+Rows we do not have are ``absent``: they keep their paper numbers and their reason, and get no cell.
 """
 
 from __future__ import annotations
@@ -156,8 +156,7 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
                  Row("GC-PGP", "goal-conditioned PGP", _p(47.02, 44.29),
                      absent="not built: PGP's policy samples traversals of a lane graph, which our features do "
                             "not hold (docs/baselines.md)"),
-                 Row("UrbanDriver", "vectorised policy trained closed loop", _p(51.67, 49.06),
-                     absent="not built yet (docs/baselines.md)"),
+                 Row("UrbanDriver", "vectorised policy trained closed loop", _p(51.67, 49.06)),
                  Row("PDM-Closed", "rule-based", _p(64.18, 62.26)),
                  Row("PlanTF", "Transformer encoder, one planning head on the ego token, state dropout",
                      _p(72.56, 60.34)),
@@ -232,6 +231,7 @@ BASELINE_RECIPES: dict[str, dict[str, Any]] = {
     "PLUTO": {"augment": "none", "post": "pdm"},
     "AsyncDriver": {"llm": True, "schedule": ASYNCDRIVER_SCHEDULE},
     "Diffusion Planner": {"augment": "none", "diffusion": True},
+    "UrbanDriver": {"augment": "none", "urbandriver": True},
     "Ours": {"refine": True, "llm": True},
 }
 
@@ -239,7 +239,7 @@ BASELINE_RECIPES: dict[str, dict[str, Any]] = {
 def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple[str, ...], *,
              augment: str = "interaction", radius: float = 50.0, refine: bool = False, categories: str = "R0",
              llm: bool = False, gate: bool = True, schedule: str = "adaptive", infer_refine: bool = False,
-             post: str = "none", plantf: bool = False, diffusion: bool = False) -> Cell:
+             post: str = "none", plantf: bool = False, diffusion: bool = False, urbandriver: bool = False) -> Cell:
     """A learned-planner cell: the M0..M3 ladder, its ablations and the learned baselines are
     switches of this one recipe.
 
@@ -247,7 +247,8 @@ def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple
     refines at inference, with a model trained without it; ``post`` is the learned planner's
     post-processing at inference (``pdm``: PLUTO's); ``plantf`` trains PlanTF's network (with its
     state dropout and state perturbation) instead of PLUTO's, ``diffusion`` Diffusion Planner's
-    (with its state perturbation).
+    (with its state perturbation), ``urbandriver`` UrbanDriver's (unrolled as the ``urbandriver-tiny``
+    preset; no state perturbation: l5kit perturbs only its open-loop model's samples).
     """
     data = DataOptions(augment=augment, radius=radius, seed=seed if augment == "random" else 0,
                        sample_every=profile.sample_every)
@@ -260,6 +261,10 @@ def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple
         from diffplan.model.config import DIFFUSION_OVERRIDES
 
         train.update(DIFFUSION_OVERRIDES, perturb_prob=DIFFUSION_PERTURB_PROB)
+    if urbandriver:
+        from diffplan.model.config import URBANDRIVER_OVERRIDES, URBANDRIVER_TINY_UNROLL
+
+        train.update(URBANDRIVER_OVERRIDES, urbandriver_unroll=URBANDRIVER_TINY_UNROLL)
     if refine:
         train.update(refine=True, refine_categories=categories)
     options: dict[str, str] = {"refine": "true"} if infer_refine else {}

@@ -119,6 +119,9 @@ TRAIN_PRESETS["plantf"] = TRAIN_PRESETS["paper"]
 # not ours to run: docs/baselines.md)
 TRAIN_PRESETS["diffusion-tiny"] = TRAIN_PRESETS["tiny"]
 TRAIN_PRESETS["diffusion"] = TRAIN_PRESETS["paper"]
+# and UrbanDriver (l5kit's notebook trains with Adam at lr 1e-3, batch 12: docs/baselines.md)
+TRAIN_PRESETS["urbandriver-tiny"] = TRAIN_PRESETS["tiny"]
+TRAIN_PRESETS["urbandriver"] = TRAIN_PRESETS["paper"]
 
 
 class WarmupCosine:
