@@ -114,6 +114,18 @@ def test_the_scene_of_a_later_call_is_the_logged_agents_and_the_driven_ego_in_it
     assert torch.equal(first.agents[:, :, 0], batch.agent_history[:, :, -1, 0:3] * batch.agent_valid[:, :, -1:])
 
 
+def test_a_polyline_kind_at_its_own_length_encodes_as_padded_to_the_longest() -> None:
+    model = _model()
+    assert model.urbandriver is not None
+    net = model.urbandriver.net
+    torch.manual_seed(1)
+    x, ok = torch.randn(2, 5, 4, 3), torch.rand(2, 5, 4) > 0.3
+    short = net.subgraph(net.input_embed(x) + net.pos[:4], ok)
+    padded = net.subgraph(net.input_embed(torch.nn.functional.pad(x, (0, 0, 0, 16))) + net.pos[:20],
+                          torch.nn.functional.pad(ok, (0, 16)))
+    assert torch.allclose(short, padded, atol=1e-6) and bool((short[~ok.any(-1)] == 0).all())
+
+
 def test_the_pose_update_and_the_reprojection_have_the_jacobians_of_their_formulas() -> None:
     torch.manual_seed(0)
     pose = torch.randn(2, 3, dtype=torch.float64, requires_grad=True)
@@ -198,7 +210,7 @@ def test_drives_a_closed_loop_scenario_and_survives_a_checkpoint_round_trip(tmp_
 def test_config_presets_and_refusals() -> None:
     tiny, ud = preset("tiny"), preset("urbandriver-tiny")
     assert ud == tiny.with_overrides({**URBANDRIVER_OVERRIDES, "urbandriver_unroll": URBANDRIVER_TINY_UNROLL})
-    assert (ud.dim, ud.encoder_layers, ud.num_modes, ud.urbandriver_unroll, ud.urbandriver_detach) == (64, 3, 1, 3,
+    assert (ud.dim, ud.encoder_layers, ud.num_modes, ud.urbandriver_unroll, ud.urbandriver_detach) == (64, 3, 1, 2,
                                                                                                        False)
     paper = preset("urbandriver")
     assert (paper.dim, paper.heads, paper.mlp_ratio, paper.urbandriver_unroll, paper.urbandriver_discount) == (

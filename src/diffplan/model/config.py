@@ -49,8 +49,9 @@ DIFFUSION_OVERRIDES: dict[str, Any] = {"architecture": "diffusion", "num_modes":
 #: Its one global attention layer is not a decoder stack: decoder_layers 1, the least the field allows
 URBANDRIVER_OVERRIDES: dict[str, Any] = {"architecture": "urbandriver", "num_modes": 1, "encoder_layers": 3,
                                          "decoder_layers": 1, "mlp_ratio": 4, "dropout": 0.0, "drop_path": 0.0}
-#: the unroll of the tiny preset and of the baselines table's row (l5kit's 11 costs 12 policy calls a step)
-URBANDRIVER_TINY_UNROLL = 3
+#: the unroll of the tiny preset and of the baselines table's row (l5kit's 11 costs 12 policy calls a step;
+#: 2 costs 3)
+URBANDRIVER_TINY_UNROLL = 2
 _NESTED = ("features", "refine_lm")
 #: [low, high] of every number of PlannerModelConfig. The highs are far beyond PLUTO's sizes (D 128,
 #: 4 + 4 layers, 12 modes) yet keep a model within a few GB: a checkpoint's config is bounded before
@@ -307,9 +308,10 @@ PRESETS["diffusion-tiny"] = PRESETS["tiny"].with_overrides(DIFFUSION_OVERRIDES, 
 PRESETS["diffusion"] = PRESETS["paper"].with_overrides(
     {**DIFFUSION_OVERRIDES, "dim": 192, "heads": 6, "encoder_layers": 3, "decoder_layers": 3, "drop_path": 0.1,
      "dropout": 0.1}, "PRESETS[diffusion]")
-# UrbanDriver at ``tiny``'s width, unrolled for URBANDRIVER_TINY_UNROLL calls so a training step costs about
-# what PlanTF's tiny one does on two CPU cores, and at l5kit's sizes (open_loop_model.py: _d_local =
-# _d_global = 256; global_graph.py: nhead 8; config.yaml: 12 unrolled frames, no warm-up)
+# UrbanDriver at ``tiny``'s width, unrolled URBANDRIVER_TINY_UNROLL calls after the first so a training step
+# stays near PlanTF-tiny's cost on two CPU cores (3 policy calls: 0.6-0.7x its samples/s, benchmarks/planner.py),
+# and at l5kit's sizes (open_loop_model.py: _d_local = _d_global = 256; global_graph.py: nhead 8;
+# config.yaml: 12 unrolled frames, no warm-up)
 PRESETS["urbandriver-tiny"] = PRESETS["tiny"].with_overrides(
     {**URBANDRIVER_OVERRIDES, "urbandriver_unroll": URBANDRIVER_TINY_UNROLL}, "PRESETS[urbandriver-tiny]")
 PRESETS["urbandriver"] = PRESETS["paper"].with_overrides({**URBANDRIVER_OVERRIDES, "dim": 256, "heads": 8},

@@ -6,8 +6,10 @@ global_graph.py) on a ``PolylineScene``.
     ego token ──▶ attention (query: ego; keys: tokens + type embedding; values: tokens)
         ──▶ MLP (D → r·D → r·D → T·3) ──▶ x, y (× the per-step target scale), θ
 
-Shapes: B batch, N = 1 + A + L + C polylines, P points per polyline (padded to the longest kind),
-D model width, T future steps.
+Shapes: B batch, N = 1 + A + L + C polylines, P points per polyline, D model width, T future steps.
+l5kit pads every polyline to the longest kind's points; each kind here goes through the subgraph
+at its own length, which gives the same tokens (the padding is masked out of every max-pool, and
+everything else acts per point) at a fraction of the cost for the 4-point agents.
 """
 
 from __future__ import annotations
@@ -96,13 +98,6 @@ class LocalSubgraph(nn.Module):
         return out.reshape(b, n, d)
 
 
-def _pad_points(x: Tensor, valid: Tensor, points: int) -> tuple[Tensor, Tensor]:
-    """(B, N, P', 3), (B, N, P') -> (B, N, points, 3) and its mask, padded with invalid zeros."""
-    missing = points - x.shape[2]
-    return (torch.cat([x, x.new_zeros(*x.shape[:2], missing, 3)], dim=2),
-            torch.cat([valid, valid.new_zeros(*valid.shape[:2], missing)], dim=2))
-
-
 def polyline_types(batch: PlanningBatch) -> Tensor:
     """(B, N) the type index of every polyline: the ego, the agents by class, the lanes by their light,
     the crosswalks. Frame-independent, so one per batch serves every call of an unroll."""
@@ -152,22 +147,19 @@ class UrbanDriverNet(nn.Module):
 
     def embed(self, scene: PolylineScene) -> tuple[Tensor, Tensor]:
         """Tokens (B, N, D) ordered [ego, agents, lanes, crosswalks] and which polylines are real (B, N)."""
-        p = self.points
-
         def flat(xy: Tensor) -> Tensor:  # map points get a zero θ channel (l5kit zeroes its light channel)
             return torch.cat([xy, torch.zeros_like(xy[..., :1])], dim=-1)
 
         lane_ok = scene.lane_valid.unsqueeze(-1).expand(scene.lanes.shape[:-1])
         walk_ok = scene.crosswalk_valid.unsqueeze(-1).expand(scene.crosswalks.shape[:-1])
-        parts = [_pad_points(scene.ego.unsqueeze(1) / self.ego_std, scene.ego_valid.unsqueeze(1), p),
-                 _pad_points(scene.agents / self.other_std, scene.agent_valid, p),
-                 _pad_points(flat(scene.lanes) / self.other_std, lane_ok, p),
-                 _pad_points(flat(scene.crosswalks) / self.other_std, walk_ok, p)]
-        x = torch.cat([q[0] for q in parts], dim=1)  # (B, N, P, 3)
-        valid = torch.cat([q[1] for q in parts], dim=1)  # (B, N, P)
-        tokens = self.subgraph(self.input_embed(x) + self.pos, valid)
-        tokens = F.normalize(tokens, dim=-1) * math.sqrt(self.dim)
-        real = valid.any(-1)
+        pad = AGENT_POINTS - EGO_POINTS  # the ego's polyline is shorter than an agent's: invalid zeros
+        ego = F.pad(scene.ego / self.ego_std, (0, 0, 0, pad)).unsqueeze(1)
+        ego_ok = F.pad(scene.ego_valid, (0, pad)).unsqueeze(1)
+        parts = [(torch.cat([ego, scene.agents / self.other_std], dim=1), torch.cat([ego_ok, scene.agent_valid], 1)),
+                 (flat(scene.lanes) / self.other_std, lane_ok), (flat(scene.crosswalks) / self.other_std, walk_ok)]
+        tokens = torch.cat([self.subgraph(self.input_embed(x) + self.pos[: x.shape[2]], ok) for x, ok in parts], 1)
+        tokens = F.normalize(tokens, dim=-1) * math.sqrt(self.dim)  # (B, N, D)
+        real = torch.cat([ok.any(-1) for _, ok in parts], dim=1)
         real[:, 0] = True  # the ego is always a key (open_loop_model.py: invalid_polys[:, 0] = 0)
         return tokens, real
 
