@@ -151,12 +151,12 @@ def main() -> None:
           "the planner's default is 1 thread")
     width = max(len(r[1]) for r in rows)
     for preset_name, what, value in rows:
-        print(f"  {preset_name:14s} {what:{width}s}  {value}")
-    print(f"\n  {'preset':14s} {'parameters':>10s} {'train samples/s':>15s} {'budget h':>8s}  step p50 / p99 ms")
+        print(f"  {preset_name:16s} {what:{width}s}  {value}")
+    print(f"\n  {'preset':16s} {'parameters':>10s} {'train samples/s':>15s} {'budget h':>8s}  step p50 / p99 ms")
     for name in PRESET_NAMES:
         k = _key(name)
         p50, p99 = result[f"{k}_step_p50_ms"], result[f"{k}_step_p99_ms"]
-        print(f"  {name:14s} {result[f'{k}_params']:>10,} {result[f'{k}_train_samples_per_s']:>15.1f} "
+        print(f"  {name:16s} {result[f'{k}_params']:>10,} {result[f'{k}_train_samples_per_s']:>15.1f} "
               f"{result[f'{k}_budget_train_h']:>8.2f}  {p50:.1f} / {p99:.1f}")
     print("RESULT " + json.dumps(result, sort_keys=True))
 

@@ -309,7 +309,7 @@ PRESETS["diffusion"] = PRESETS["paper"].with_overrides(
     {**DIFFUSION_OVERRIDES, "dim": 192, "heads": 6, "encoder_layers": 3, "decoder_layers": 3, "drop_path": 0.1,
      "dropout": 0.1}, "PRESETS[diffusion]")
 # UrbanDriver at ``tiny``'s width, unrolled URBANDRIVER_TINY_UNROLL calls after the first so a training step
-# stays near PlanTF-tiny's cost on two CPU cores (3 policy calls: 0.6-0.7x its samples/s, benchmarks/planner.py),
+# stays near PlanTF-tiny's cost on two CPU cores (3 policy calls: 0.4-0.7x its samples/s, docs/baselines.md),
 # and at l5kit's sizes (open_loop_model.py: _d_local = _d_global = 256; global_graph.py: nhead 8;
 # config.yaml: 12 unrolled frames, no warm-up)
 PRESETS["urbandriver-tiny"] = PRESETS["tiny"].with_overrides(
