@@ -33,8 +33,9 @@ def test_every_table_has_the_papers_rows_in_order() -> None:
         assert [c.variant for c in cells] == [v for v in rows for _ in range(3)]
         assert [c.seed for c in cells] == [0, 1, 2] * len(rows)
     base = table_cells("baselines", 3)
-    learned = ["PlanTF", "PLUTO w/o refine", "AsyncDriver", "Diffusion Planner", "PLUTO", "Ours"]  # absent: no cell
-    assert [(c.variant, c.seed) for c in base] == [("Log replay", None), ("IDM", None), ("PDM-Closed", None),
+    learned = ["PlanTF", "PLUTO w/o refine", "AsyncDriver", "Diffusion Planner", "PLUTO", "Ours"]
+    assert [(c.variant, c.seed) for c in base] == [("Log replay", None), ("IDM", None),  # GC-PGP absent: no cell
+                                                   *(("UrbanDriver", s) for s in range(3)), ("PDM-Closed", None),
                                                    *((v, s) for v in learned for s in range(3))]
     assert {c.planner for c in base if c.seed is None} == {"log-replay", "idm", "pdm-closed"}
     assert all(c.modes == ("nonreactive", "reactive") for c in base)
