@@ -21,6 +21,7 @@ from diffplan.planning.learned import LearnedPlanner
 from diffplan.scenario.datatypes import AgentType, LaneKind, LightState
 from diffplan.sim.simulator import RunResult, SimConfig, run_scenario
 from diffplan.training.checkpoint import load_weights, save_weights
+from diffplan.training.module import PlannerModule
 from tests.scenes import road_scenario
 
 LANE_WIDTH = 3.5
@@ -147,3 +148,15 @@ def drive_after_round_trip(model: PlannerModel, cfg: PlannerModelConfig, preset_
     assert result.failure == "" and len(result.log.timestamps) == 21
     assert np.isfinite(result.log.ego.x).all() and np.isfinite(result.planner_ms).all()
     return planner, result
+
+
+def train_steps(module: PlannerModule, batch: PlanningBatch, steps: int, lr: float = 1e-3) -> None:
+    """``steps`` AdamW steps of a ``PlannerModule`` on one ``batch`` (in training mode): the loop of the
+    "losses fall over a few steps" tests."""
+    opt = torch.optim.AdamW(module.parameters(), lr=lr)
+    module.train()
+    for _ in range(steps):
+        loss = module.losses(batch)[1].total
+        opt.zero_grad()
+        loss.backward()
+        opt.step()

@@ -38,7 +38,7 @@ from diffplan.scenario.datatypes import DT
 from diffplan.sim.simulator import SimConfig, run_scenario
 from diffplan.training.checkpoint import check_weights_fit
 from diffplan.training.module import TRAIN_PRESETS, PlannerModule, TrainConfig
-from tests.model.synthetic import drive_after_round_trip, random_batch, seeded_model
+from tests.model.synthetic import drive_after_round_trip, random_batch, seeded_model, train_steps
 from tests.scenes import road_scenario
 
 CFG = dataclasses.replace(preset("diffusion-tiny"), dim=32, diffusion_steps=4, diffusion_neighbors=3)
@@ -200,7 +200,6 @@ def test_the_loss_falls_over_a_few_steps_through_the_training_module() -> None:
     torch.manual_seed(0)
     module = PlannerModule(CFG.to_dict(), TrainConfig().to_dict())
     batch = _batch(n=4)
-    opt = torch.optim.AdamW(module.parameters(), lr=1e-3)
     module.train()
 
     def loss_at_fixed_noise() -> float:
@@ -208,11 +207,7 @@ def test_the_loss_falls_over_a_few_steps_through_the_training_module() -> None:
         return float(module.losses(batch)[1].total.detach())
 
     first = loss_at_fixed_noise()
-    for _ in range(30):
-        loss = module.losses(batch)[1].total
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    train_steps(module, batch, 30)
     assert loss_at_fixed_noise() < 0.7 * first
 
 

@@ -20,7 +20,7 @@ from diffplan.planning.learned import LearnedPlanner
 from diffplan.sim.simulator import SimConfig, run_scenario
 from diffplan.training.checkpoint import check_weights_fit
 from diffplan.training.module import TRAIN_PRESETS, PlannerModule, TrainConfig
-from tests.model.synthetic import drive_after_round_trip, random_batch, seeded_model
+from tests.model.synthetic import drive_after_round_trip, random_batch, seeded_model, train_steps
 from tests.scenes import road_scenario
 
 CFG = dataclasses.replace(preset("plantf-tiny"), dim=32, fourier_bands=8, num_modes=4)
@@ -104,14 +104,9 @@ def test_losses_fall_over_a_few_steps_through_the_training_module() -> None:
     module = PlannerModule(CFG.to_dict(), TrainConfig().to_dict())
     assert module.refine is None
     batch = _batch(n=4)
-    opt = torch.optim.AdamW(module.parameters(), lr=1e-3)
     module.train()
     first = float(module.losses(batch)[1].total.detach())
-    for _ in range(30):
-        loss = module.losses(batch)[1].total
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    train_steps(module, batch, 30)
     assert float(module.losses(batch)[1].total.detach()) < 0.7 * first
 
 

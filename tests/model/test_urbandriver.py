@@ -22,7 +22,7 @@ from diffplan.model.urbandriver.network import YAW_LIMIT, target_scale
 from diffplan.scenario.datatypes import DT
 from diffplan.training.checkpoint import check_weights_fit
 from diffplan.training.module import TRAIN_PRESETS, PlannerModule, TrainConfig
-from tests.model.synthetic import drive_after_round_trip, random_batch, seeded_model
+from tests.model.synthetic import drive_after_round_trip, random_batch, seeded_model, train_steps
 
 CFG = dataclasses.replace(preset("urbandriver-tiny"), dim=32, urbandriver_unroll=3)
 
@@ -189,14 +189,9 @@ def test_losses_fall_over_a_few_closed_loop_steps_through_the_training_module() 
     torch.manual_seed(0)
     module = PlannerModule(CFG.to_dict(), TrainConfig().to_dict())
     batch = _batch(n=4)
-    opt = torch.optim.AdamW(module.parameters(), lr=1e-3)
     module.train()
     first = float(module.losses(batch)[1].total.detach())
-    for _ in range(25):
-        loss = module.losses(batch)[1].total
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    train_steps(module, batch, 25)
     assert float(module.losses(batch)[1].total.detach()) < 0.7 * first
 
 
