@@ -56,7 +56,7 @@ def test_shapes_one_plan_and_held_agents() -> None:
     assert out.best_index.tolist() == [0, 0, 0] and out.prediction.shape == (b, a, t, 3)
     held = agent_pose(batch.agent_history, batch.agent_valid)
     assert torch.equal(out.prediction, held.unsqueeze(2).expand(-1, -1, t, -1))
-    assert out.rollout.shape == out.rollout_target.shape == (b, 1, t, 3)  # evaluation: one call
+    assert out.rollout.shape == (b, 1, t, 3) and out.rollout_pose.shape == (b, 1, 3)  # evaluation: one call
     assert all(bool(torch.isfinite(getattr(out, f)).all()) for f in ("best", "rollout", "scene_tokens"))
     # speeds from the positions; heading changes within l5kit's 0.3 rad per step
     prev = torch.cat([torch.zeros(b, 1, 2), out.best[:, :-1, 0:2]], dim=1)

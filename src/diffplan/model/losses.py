@@ -34,6 +34,7 @@ from torch import Tensor
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.diffusion_planner import DiffusionOutput
 from diffplan.model.planner_model import PlannerOutput
+from diffplan.model.urbandriver.frames import expert_in_frame
 from diffplan.model.urbandriver.network import target_scale
 from diffplan.model.urbandriver.planner import UrbanDriverOutput
 from diffplan.scenario.datatypes import DT
@@ -241,11 +242,13 @@ def unroll_losses(out: UrbanDriverOutput, batch: PlanningBatch, weights: LossWei
     divided by the step's target scale (``target_scale``), θ as a wrapped difference in rad, times the
     step's validity and the call's weight; the mean over all B·(K + 1)·T·3 entries (l5kit's torch.mean,
     padding included). With one call (K = 0, or in evaluation) it is l5kit's open-loop loss; L_plan."""
-    diff = out.rollout - out.rollout_target  # (B, K + 1, T, 3)
+    expert = [expert_in_frame(batch, k, out.rollout_pose[:, k]) for k in range(out.rollout.shape[1])]
+    diff = out.rollout - torch.stack([g for g, _ in expert], dim=1)  # (B, K + 1, T, 3)
     scale = target_scale(diff.shape[2]).to(diff)
     dtheta = torch.remainder(diff[..., 2:3] + math.pi, 2 * math.pi) - math.pi
     err = torch.cat([diff[..., 0:2] / scale, dtheta], dim=-1).abs()
-    w = out.rollout_valid.to(err.dtype) * out.rollout_weight.to(err.dtype)[None, :, None]
+    valid = torch.stack([ok for _, ok in expert], dim=1)  # (B, K + 1, T)
+    w = valid.to(err.dtype) * out.rollout_weight.to(err.dtype)[None, :, None]
     plan = (err * w.unsqueeze(-1)).mean()
     zero = plan * 0.0
     zeros = w.new_zeros(w.shape[0])

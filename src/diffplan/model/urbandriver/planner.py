@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.config import PlannerModelConfig
 from diffplan.model.planner_model import PlannerOutput, SceneEncoding, agent_pose, speeds_from_positions
-from diffplan.model.urbandriver.frames import advance_pose, expert_in_frame, scene_at
+from diffplan.model.urbandriver.frames import advance_pose, scene_at
 from diffplan.model.urbandriver.network import UrbanDriverNet
 
 
@@ -29,13 +29,11 @@ class UrbanDriverOutput(PlannerOutput):
     """A ``PlannerOutput`` (one mode: trajectories (B, 1, 1, T, 4), the plan as ``best`` and ``ref_free``;
     agents hold their latest pose in ``prediction``: UrbanDriver predicts none) plus the rollout the loss
     reads, K + 1 calls (1 in evaluation): ``rollout`` (B, K + 1, T, 3) each call's plan (x, y, θ) in its
-    own frame, ``rollout_target`` (B, K + 1, T, 3) the expert in that frame, ``rollout_valid``
-    (B, K + 1, T), ``rollout_weight`` (K + 1,) the calls' loss weights and ``rollout_pose`` (B, K + 1, 3)
-    the frame of each call in the batch's frame."""
+    own frame, ``rollout_weight`` (K + 1,) the calls' loss weights and ``rollout_pose`` (B, K + 1, 3)
+    the frame of each call in the batch's frame (the loss takes each call's expert target from it:
+    ``frames.expert_in_frame``)."""
 
     rollout: Tensor
-    rollout_target: Tensor
-    rollout_valid: Tensor
     rollout_weight: Tensor
     rollout_pose: Tensor
 
@@ -80,7 +78,6 @@ class UrbanDriver(nn.Module):
         else:
             plans, poses = [first], first.new_zeros(first.shape[0], 1, 3)
             weight = torch.ones(1)
-        targets = [expert_in_frame(batch, k, poses[:, k]) for k in range(len(plans))]
         plan = torch.cat([first, speeds_from_positions(first[..., 0:2]).unsqueeze(-1)], dim=-1)  # (B, T, 4)
         b, t = plan.shape[:2]
         held = agent_pose(batch.agent_history, batch.agent_valid).unsqueeze(2).expand(-1, -1, t, -1)
@@ -88,6 +85,4 @@ class UrbanDriver(nn.Module):
         return UrbanDriverOutput(trajectories=plan[:, None, None], scores=plan.new_zeros(b, 1, 1), ref_free=plan,
                                  prediction=held, best=plan, best_index=index, scene_tokens=scene.tokens,
                                  scene_mask=scene.mask, target_rule="winner", rollout=torch.stack(plans, dim=1),
-                                 rollout_target=torch.stack([g for g, _ in targets], 1),
-                                 rollout_valid=torch.stack([ok for _, ok in targets], 1),
                                  rollout_weight=weight.to(plan.device), rollout_pose=poses)
