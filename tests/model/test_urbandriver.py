@@ -18,8 +18,18 @@ from diffplan.model.losses import compute_losses
 from diffplan.model.planner_model import PlannerModel, agent_pose, count_parameters
 from diffplan.model.urbandriver import UrbanDriver, UrbanDriverOutput
 from diffplan.model.urbandriver.frames import EGO_POINTS, advance_pose, expert_in_frame, scene_at, to_frame
-from diffplan.model.urbandriver.network import YAW_LIMIT, target_scale
-from diffplan.scenario.datatypes import DT
+from diffplan.model.urbandriver.network import (
+    AGENT_BIKE,
+    AGENT_CAR,
+    AGENT_OTHER,
+    AGENT_PEDESTRIAN,
+    CROSSWALK,
+    EGO,
+    YAW_LIMIT,
+    polyline_types,
+    target_scale,
+)
+from diffplan.scenario.datatypes import DT, AgentType, LightState
 from diffplan.training.checkpoint import check_weights_fit
 from diffplan.training.module import TRAIN_PRESETS, PlannerModule, TrainConfig
 from tests.model.synthetic import drive_after_round_trip, random_batch, seeded_model, train_steps
@@ -124,6 +134,26 @@ def test_a_polyline_kind_at_its_own_length_encodes_as_padded_to_the_longest() ->
     padded = net.subgraph(net.input_embed(torch.nn.functional.pad(x, (0, 0, 0, 16))) + net.pos[:20],
                           torch.nn.functional.pad(ok, (0, 16)))
     assert torch.allclose(short, padded, atol=1e-6) and bool((short[~ok.any(-1)] == 0).all())
+
+
+def test_polyline_types_by_hand() -> None:
+    """ego, then agents by class (an unknown class as 'other'), lanes by light (unknown light and an
+    out-of-range code as the unknown-light type), then crosswalks."""
+    batch = _batch(1)
+    na, nl, nc = batch.agent_type.shape[1], batch.lane_light.shape[1], batch.crosswalk_valid.shape[1]
+    agents = torch.full((1, na), int(AgentType.VEHICLE))
+    agents[0, :5] = torch.tensor([int(AgentType.VEHICLE), int(AgentType.PEDESTRIAN), int(AgentType.CYCLIST),
+                                  int(AgentType.STATIC), 17])
+    lanes = torch.full((1, nl), int(LightState.GREEN))
+    lanes[0, :5] = torch.tensor([int(LightState.GREEN), int(LightState.YELLOW), int(LightState.RED),
+                                 int(LightState.UNKNOWN), -1])
+    types = polyline_types(dataclasses.replace(batch, agent_type=agents.to(batch.agent_type.dtype),
+                                               lane_light=lanes.to(batch.lane_light.dtype)))
+    assert types.shape == (1, 1 + na + nl + nc)
+    assert types[0, 0] == EGO
+    assert types[0, 1:6].tolist() == [AGENT_CAR, AGENT_PEDESTRIAN, AGENT_BIKE, AGENT_OTHER, AGENT_OTHER]
+    assert types[0, 1 + na:6 + na].tolist() == [8, 7, 6, 5, 5]
+    assert (types[0, 1 + na + nl:] == CROSSWALK).all()
 
 
 def test_the_pose_update_and_the_reprojection_have_the_jacobians_of_their_formulas() -> None:

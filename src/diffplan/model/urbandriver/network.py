@@ -98,16 +98,21 @@ class LocalSubgraph(nn.Module):
         return out.reshape(b, n, d)
 
 
+def _lookup(codes: Tensor, table: dict[int, int], default: int) -> Tensor:
+    """``table[code]`` for every element of ``codes``, ``default`` for a code the table does not name."""
+    lut = torch.full((max(table) + 1,), default, dtype=torch.long, device=codes.device)
+    lut[torch.tensor(list(table), device=codes.device)] = torch.tensor(list(table.values()), device=codes.device)
+    known = (codes >= 0) & (codes < len(lut))
+    return torch.where(known, lut[codes.clamp(0, len(lut) - 1)], default)
+
+
 def polyline_types(batch: PlanningBatch) -> Tensor:
     """(B, N) the type index of every polyline: the ego, the agents by class, the lanes by their light,
     the crosswalks. Frame-independent, so one per batch serves every call of an unroll."""
     b, dev = batch.batch_size, batch.agent_type.device
-    agents = torch.full_like(batch.agent_type, AGENT_OTHER)
-    for kind, code in AGENT_OF_TYPE.items():
-        agents = torch.where(batch.agent_type == int(kind), torch.full_like(agents, code), agents)
-    lanes = torch.full_like(batch.lane_light, LANE_OF_LIGHT[LightState.UNKNOWN])
-    for state, code in LANE_OF_LIGHT.items():
-        lanes = torch.where(batch.lane_light == int(state), torch.full_like(lanes, code), lanes)
+    agents = _lookup(batch.agent_type.long(), {int(k): v for k, v in AGENT_OF_TYPE.items()}, AGENT_OTHER)
+    lanes = _lookup(batch.lane_light.long(), {int(k): v for k, v in LANE_OF_LIGHT.items()},
+                    LANE_OF_LIGHT[LightState.UNKNOWN])
     walks = torch.full(batch.crosswalk_valid.shape, CROSSWALK, dtype=torch.long, device=dev)
     return torch.cat([torch.full((b, 1), EGO, dtype=torch.long, device=dev), agents, lanes, walks], dim=1)
 
