@@ -101,7 +101,7 @@ def test_overrides_reach_the_right_config_and_reject_unknown_keys() -> None:
     assert t.loss_weights.velocity == 1.0 and t.loss_weights.velocity_form == "relative"
     with pytest.raises(DataError, match="must be a string"):
         apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"loss_velocity_form": 2})
-    with pytest.raises(DataError, match="loss_velocity_form"):
+    with pytest.raises(DataError, match=r"loss_velocity_form.*percent.*one of absolute, relative"):
         apply_overrides(preset("tiny"), TRAIN_PRESETS["tiny"], {"loss_velocity_form": "percent"})
 
 

@@ -67,12 +67,14 @@ class TrainConfig:
                   "grad_clip": self.grad_clip > 0, "num_workers": self.num_workers >= 0,
                   "perturb_prob": 0 <= self.perturb_prob <= 1, "start_repeats": 1 <= self.start_repeats <= 100,
                   "min_lr_ratio": 0 <= self.min_lr_ratio <= 1, "loss_velocity": self.loss_velocity >= 0,
-                  "loss_velocity_form": self.loss_velocity_form in VELOCITY_FORMS,
                   "val_every_epochs": self.val_every_epochs >= 1,
                   "select_scenarios": self.select_scenarios >= 0, "select_every": self.select_every >= 1}
         for name, ok in checks.items():
             if not ok:
                 raise DataError("TrainConfig", name, getattr(self, name), "out of range")
+        if self.loss_velocity_form not in VELOCITY_FORMS:
+            raise DataError("TrainConfig", "loss_velocity_form", self.loss_velocity_form,
+                            f"must be one of {', '.join(VELOCITY_FORMS)}")
 
     @property
     def loss_weights(self) -> LossWeights:
