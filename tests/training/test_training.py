@@ -243,7 +243,7 @@ KILL_SCRIPT = textwrap.dedent("""
 
     class KillAtStep(Callback):
         def on_train_batch_end(self, trainer, *args):
-            if trainer.global_step == 5:
+            if trainer.global_step == {kill_at}:
                 os.kill(os.getpid(), signal.SIGKILL)  # no clean-up of any kind
 
     overrides = {overrides}
@@ -269,13 +269,18 @@ class _Capture(Callback):
 def killed_run(cache: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     run = tmp_path_factory.mktemp("killed") / "run"
     overrides = {**SMALL, "epochs": 3, "max_steps": 8, "checkpoint_every": 2}
-    script = run.parent / "kill.py"
-    script.write_text(KILL_SCRIPT.replace("{overrides}", repr(overrides)))
+    _kill_9_at(cache, run, overrides, 5)
+    return run, overrides
+
+
+def _kill_9_at(cache: Path, run: Path, overrides: dict[str, Any], step: int) -> None:
+    """Train in a child process that SIGKILLs itself once ``step`` optimizer steps are done."""
+    script = run.parent / f"kill_{run.name}.py"
+    script.write_text(KILL_SCRIPT.replace("{overrides}", repr(overrides)).replace("{kill_at}", str(step)))
     env = {**os.environ, "PYTHONPATH": str(REPO / "src")}
     proc = subprocess.run([sys.executable, str(script), str(cache), str(run)], env=env, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode == -9, proc.stderr[-2000:]
-    return run, overrides
 
 
 def test_resume_after_kill_continues_from_the_last_checkpoint(cache: Path,
@@ -301,6 +306,42 @@ def test_resume_after_kill_continues_from_the_last_checkpoint(cache: Path,
     for k, v in saved["state_dict"].items():
         assert torch.equal(cap.weights[k], v), k
     assert result.global_step == 8 and (run / "model.safetensors").is_file()
+
+
+class _Batches(Callback):
+    """Each training batch's ego states and futures, by the optimizer steps done before it."""
+
+    def __init__(self) -> None:
+        self.seen: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def on_train_batch_start(self, trainer: L.Trainer, pl_module: L.LightningModule, batch: Any,
+                             batch_idx: int) -> None:
+        self.seen[trainer.global_step] = (batch.ego_state.clone(), batch.ego_future.clone())
+
+
+def test_a_run_resumed_mid_epoch_trains_on_the_batches_of_an_uninterrupted_one(cache: Path,
+                                                                                 tmp_path: Path) -> None:
+    """Killed one batch into its second epoch, the resumed run goes on with that epoch's own order
+    (not the first epoch's) and with the batches the epoch had not drawn yet (not its first ones
+    again), perturbations included: from the checkpoint on it sees what an uninterrupted run sees."""
+    from diffplan.features.dataset import CachedDataset
+
+    per_epoch = -(-len(CachedDataset(cache, "train")) // SMALL["batch_size"])
+    assert per_epoch >= 3, "the test cache needs a few batches per epoch"
+    overrides = {**SMALL, "epochs": 3, "max_steps": per_epoch + 4, "checkpoint_every": 1, "perturb_prob": 0.5}
+    whole = _Batches()
+    train("tiny", cache, tmp_path / "whole", overrides, progress=False, callbacks=[whole])
+    run = tmp_path / "killed"
+    _kill_9_at(cache, run, overrides, per_epoch + 2)  # its last whole checkpoint: one batch into epoch 1
+    last = latest_checkpoint(run / "checkpoints")
+    assert last is not None and load_checkpoint_dir(last)["global_step"] in (per_epoch + 1, per_epoch + 2)
+    resumed = _Batches()
+    result = train("tiny", cache, run, overrides, resume=True, progress=False, callbacks=[resumed])
+    assert result.global_step == per_epoch + 4
+    assert min(resumed.seen) > per_epoch and sorted(resumed.seen) == [s for s in sorted(whole.seen)
+                                                                      if s >= min(resumed.seen)]
+    for step, (state, future) in resumed.seen.items():
+        assert torch.equal(state, whole.seen[step][0]) and torch.equal(future, whole.seen[step][1]), step
 
 
 def test_a_corrupted_checkpoint_stops_resume_with_a_clear_error(cache: Path,
@@ -575,6 +616,26 @@ def test_split_test_leaves_out_the_selection_scenarios_and_evaluate_finds_its_da
     capsys.readouterr()
     assert main(["evaluate", "--planner", "idm", "-o", str(out)]) == 2
     assert "give --data" in capsys.readouterr().err
+
+
+def test_samplers_draw_the_order_of_the_epoch_they_are_set_to() -> None:
+    """``set_epoch(e)`` gives the order a sampler that counted its passes gives on pass e, so a
+    resumed run (Lightning sets the epoch) draws what an uninterrupted one drew; ``ResumeSampler``
+    leaves out what ``drawn`` says the epoch already gave."""
+    from diffplan.training.data import ResumeSampler, Shuffled
+
+    counted = Shuffled(10, seed=3)
+    passes = [list(counted) for _ in range(3)]
+    assert all(sorted(p) == list(range(10)) for p in passes) and passes[0] != passes[1] != passes[2]
+    fresh = Shuffled(10, seed=3)
+    fresh.set_epoch(2)
+    assert list(fresh) == passes[2] and passes[0] != list(Shuffled(10, seed=4))
+    drawn = [4]
+    resumed = ResumeSampler(Shuffled(10, seed=3), lambda: drawn[0])
+    resumed.set_epoch(1)
+    assert len(resumed) == 10 and list(resumed) == passes[1][4:]  # mid-epoch: the rest of epoch 1
+    drawn[0] = 0
+    assert list(resumed) == passes[2]  # the next epoch whole
 
 
 # ----------------------------------------------------------------------------- start samples

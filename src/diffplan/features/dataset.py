@@ -544,6 +544,11 @@ class ChunkShuffleSampler(Sampler[int]):
     def __len__(self) -> int:
         return len(self.dataset) if self.repeats is None else int(self.repeats.sum())
 
+    def set_epoch(self, epoch: int) -> None:
+        """The next pass is epoch ``epoch``'s order (Lightning sets it before each epoch, so a
+        resumed run draws its own epochs' orders); without it each pass counts one on."""
+        self.epoch = epoch
+
     def __iter__(self) -> Iterator[int]:
         rng = np.random.default_rng([self.seed, self.epoch])
         self.epoch += 1

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import itertools
+import math
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -11,7 +13,7 @@ import numpy as np
 import torch
 from lightning.pytorch.utilities import rank_zero_info
 from numpy.typing import NDArray
-from torch.utils.data import DataLoader, Dataset, RandomSampler, Sampler, SequentialSampler
+from torch.utils.data import DataLoader, Dataset, Sampler, SequentialSampler
 
 from diffplan.errors import DataError
 from diffplan.features.batch import PlanningFeatures, collate
@@ -60,6 +62,44 @@ class EpochSampler(Sampler[tuple[int, int]]):
         return ((epoch, i) for i in self.inner)
 
 
+class Shuffled(Sampler[int]):
+    """A random order of ``range(n)`` drawn from (seed, epoch): Lightning's ``set_epoch`` picks the
+    epoch (so a resumed run draws the orders an uninterrupted one would), else each pass counts on."""
+
+    def __init__(self, n: int, seed: int = 0) -> None:
+        self.n, self.seed, self.epoch = n, seed % 2**32, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __iter__(self) -> Iterator[int]:
+        epoch, self.epoch = self.epoch, self.epoch + 1
+        return (int(i) for i in np.random.default_rng([self.seed, epoch]).permutation(self.n))
+
+
+class ResumeSampler(Sampler[Any]):
+    """``inner`` whose pass starts part-way when ``drawn()`` (asked as each pass starts) says how many
+    of the epoch's items were already trained on: a run resumed from a checkpoint written in the
+    middle of an epoch goes on with the batches that epoch had not drawn yet instead of drawing its
+    first ones again."""
+
+    def __init__(self, inner: Sampler[Any], drawn: Callable[[], int]) -> None:
+        self.inner, self.drawn = inner, drawn
+
+    def set_epoch(self, epoch: int) -> None:
+        if callable(getattr(self.inner, "set_epoch", None)):
+            self.inner.set_epoch(epoch)  # type: ignore[attr-defined]
+
+    def __len__(self) -> int:
+        return len(self.inner)  # type: ignore[arg-type]
+
+    def __iter__(self) -> Iterator[Any]:
+        return itertools.islice(iter(self.inner), max(0, int(self.drawn())), None)
+
+
 #: a start sample: the subject stands now (below this speed) and its expert future travels at
 #: least ``START_MIN_TRAVEL_M`` (the scenario extraction's parked-car rule, ``min_travel_m``)
 START_MAX_SPEED_MPS = 0.5
@@ -81,8 +121,10 @@ class PlanningDataModule(L.LightningDataModule):
 
     Either ``data_dir`` (a cache written by ``diffplan dataset build``; its ``train`` and ``val``
     splits) or explicit ``train_set`` / ``val_set``. An empty validation split disables validation;
-    an empty training split is an error. Shuffling is seeded. ``semantic``: each sample also carries
-    its cached F_sem (``diffplan llm cache``), batches are ``SemanticBatch`` (planner M3 / M3*).
+    an empty training split is an error. Shuffling is seeded by (seed, epoch), and a run resumed
+    from a checkpoint written mid-epoch goes on with that epoch's remaining batches
+    (``ResumeSampler``). ``semantic``: each sample also carries its cached F_sem (``diffplan llm
+    cache``), batches are ``SemanticBatch`` (planner M3 / M3*).
     ``perturb``: a probability (PlanTF's other settings) or a ``PerturbConfig``; the training split's
     samples are then perturbed (``PerturbedDataset``, seeded from ``seed``), validation never.
     ``start_repeats`` > 1: every start sample (``start_samples``) of a cache's training split comes
@@ -138,14 +180,29 @@ class PlanningDataModule(L.LightningDataModule):
                 rank_zero_info(f"start samples (standing, then driving off): {self.num_start_samples} of "
                                f"{len(base)}, each {self.start_repeats} times per epoch")
             sampler = ChunkShuffleSampler(base, self.seed, repeats=repeats)
+        sized: Any = inner
+        if shuffle and sampler is None:
+            sampler = Shuffled(len(sized), self.seed)
         if isinstance(ds, PerturbedDataset):  # its samples need the epoch: the same order, tagged
-            sized: Any = inner
-            plain = RandomSampler(sized, generator=gen) if shuffle else SequentialSampler(sized)
-            sampler = EpochSampler(sampler or plain)
-        return DataLoader(ds, batch_size=self.batch_size, shuffle=shuffle and sampler is None, sampler=sampler,
+            sampler = EpochSampler(sampler or SequentialSampler(sized))
+        if shuffle and sampler is not None:
+            per_epoch = math.ceil(len(sampler) / self.batch_size)  # type: ignore[arg-type]
+            sampler = ResumeSampler(sampler, lambda: self._resumed_batches(per_epoch) * self.batch_size)
+        return DataLoader(ds, batch_size=self.batch_size, sampler=sampler,
                           generator=gen, collate_fn=collate_semantic if isinstance(inner, SemanticDataset) else collate,
                           num_workers=self.num_workers,
                           persistent_workers=self.num_workers > 0)
+
+    def _resumed_batches(self, per_epoch: int) -> int:
+        """Batches of the current epoch the trainer has trained on as the epoch's pass starts: 0 on a
+        fresh start and at every epoch's start, k after a restore from a checkpoint written k batches
+        into an epoch (Lightning has restored its loops by then). Under DDP Lightning's distributed
+        sampler wraps ours, and a mid-epoch resume draws the epoch from its start (Lightning warns)."""
+        trainer = self.trainer
+        if trainer is None or trainer.world_size != 1:
+            return 0
+        done = int(trainer.fit_loop.epoch_loop.batch_progress.current.completed)
+        return done if 0 < done < per_epoch else 0
 
     def train_dataloader(self) -> DataLoader[Any]:
         assert self.train_set is not None, "setup() first"

@@ -197,7 +197,11 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
     module = PlannerModule(model_cfg.to_dict(), train_cfg.to_dict())
     ckpt = latest_checkpoint(run / "checkpoints") if resume else None
     with warnings.catch_warnings():
-        for noise in _NOISE + ((".*Checkpoint directory .* exists and is not empty.*",) if resume else ()):
+        # on one device the data module resumes mid-epoch itself (``PlanningDataModule._resume_batches``)
+        own = devices == 1 and isinstance(dm, PlanningDataModule)
+        resumed = (".*Checkpoint directory .* exists and is not empty.*",
+                   *((".*resuming from a checkpoint that ended before the epoch ended.*",) if own else ()))
+        for noise in _NOISE + (resumed if resume else ()):
             warnings.filterwarnings("ignore", message=noise)
         trainer.fit(module, datamodule=dm, ckpt_path=str(ckpt) if ckpt else None)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
