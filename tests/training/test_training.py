@@ -11,6 +11,7 @@ import pickle
 import subprocess
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -106,12 +107,14 @@ def test_overrides_reach_the_right_config_and_reject_unknown_keys() -> None:
 
 
 def test_the_standard_profile_is_a_budget_for_the_tiny_network() -> None:
-    """``standard`` = the tiny network, PlanTF's perturbation, and thousands of optimizer steps on the
-    full real training split (38,065 samples with ``--subjects all``); the last weights are the run's
+    """``standard`` = the tiny network with PlanTF's state dropout 0.75, PlanTF's perturbation, the
+    start samples repeated, the relative velocity loss, and thousands of optimizer steps on the full
+    real training split (38,065 samples with ``--subjects all``); the last weights are the run's
     (closed-loop selection on a dozen scenarios measured worse, docs/results.md)."""
-    assert preset("standard") == preset("tiny")
+    assert preset("standard") == replace(preset("tiny"), ego_state_dropout=0.75)
     std = TRAIN_PRESETS["standard"]
-    assert 0.0 < std.perturb_prob < 1.0 and std.select_scenarios == 0
+    assert 0.0 < std.perturb_prob < 1.0 and std.select_scenarios == 0 and std.start_repeats == 4
+    assert std.loss_weights.velocity == 1.0 and std.loss_weights.velocity_form == "relative"
     steps = std.epochs * (38_065 // std.batch_size)
     assert 2_000 <= steps <= 10_000 and std.checkpoint_every < steps // std.epochs
 

@@ -2,8 +2,9 @@
 
 1. generate SUMO traffic on shipped networks (or use ``--data``),
 2. build the feature cache with interaction-aware augmentation, every vehicle a subject,
-3. train the tiny planner briefly (the ``standard`` profile's closed-loop recipe: state dropout,
-   PlanTF's state perturbation, repeated start samples),
+3. train the tiny planner briefly (part of the ``standard`` profile's closed-loop recipe: the tiny
+   preset's state dropout, PlanTF's state perturbation, repeated start samples; the velocity loss
+   is off, as it was never measured on the demo's budget),
 4. evaluate it closed loop (non-reactive and reactive), raw and with PLUTO's post-processing
    (``post=pdm``, the paper's "PLUTO" row), next to IDM and PDM-Closed on scenarios cut from the
    validation recordings,
@@ -163,8 +164,8 @@ def demo_cmd(args: argparse.Namespace) -> int:
     fresh = out / f".model-{os.getpid()}"
     shutil.rmtree(fresh, ignore_errors=True)
     try:
-        # the standard profile's closed-loop recipe (state perturbation on half the samples, the start
-        # samples repeated) on the tiny budget; state dropout is the model's default
+        # part of the standard profile's closed-loop recipe (state perturbation on half the samples, the
+        # start samples repeated) on the tiny budget, with the tiny preset's state dropout
         train("tiny", out / "dataset", fresh, overrides={"epochs": args.epochs, "batch_size": 32,
                                                           "warmup_epochs": min(1.0, float(args.epochs)),
                                                           "perturb_prob": 0.5, "start_repeats": 4},

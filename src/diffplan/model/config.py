@@ -294,8 +294,9 @@ PRESETS: dict[str, PlannerModelConfig] = {
     # PLUTO's config/model/pluto_model.yaml sizes
     "paper": PlannerModelConfig(),
 }
-# the ``standard`` training profile trains the tiny network (the profile is a training budget)
-PRESETS["standard"] = PRESETS["tiny"]
+# the ``standard`` training profile trains the tiny network (the profile is a training budget) with
+# PlanTF's / PLUTO's ego-state dropout 0.75 (the tiny preset's 0.5 suits its few-minute runs)
+PRESETS["standard"] = replace(PRESETS["tiny"], ego_state_dropout=0.75)
 # PlanTF sized like ``tiny`` (trains on two CPU cores) and with PlanTF's own sizes (planTF.yaml: dim 128,
 # 4 encoder layers, 8 heads, 6 modes, drop-path 0.2, no dropout)
 PRESETS["plantf-tiny"] = PRESETS["tiny"].with_overrides(PLANTF_OVERRIDES, "PRESETS[plantf-tiny]")
