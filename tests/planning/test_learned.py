@@ -151,6 +151,14 @@ def test_bad_checkpoints_and_options_give_clear_errors(run_dir: Path, tmp_path: 
         LearnedPlanner.from_checkpoint(str(run_dir), heading="true")
     assert LearnedPlanner.from_checkpoint(str(run_dir), heading="Motion").heading == "motion"
     assert LearnedPlanner.from_checkpoint(str(run_dir)).heading == "model"  # the default
+    motion = tmp_path / "motion.safetensors"  # a checkpoint of the standard profile: its own default
+    save_weights(motion, PlannerModel(CFG).state_dict(), dataclasses.replace(CFG, plan_heading="motion"))
+    assert LearnedPlanner.from_checkpoint(str(motion)).heading == "motion"
+    assert LearnedPlanner.from_checkpoint(str(motion), heading="model").heading == "model"
+    assert LearnedPlanner(PlannerModel(dataclasses.replace(CFG, plan_heading="motion"))).heading == "motion"
+    assert preset("standard").plan_heading == "motion" and preset("tiny").plan_heading == "model"
+    with pytest.raises(DiffplanError, match=r"plan_heading.*'sideways'.*one of model, motion"):
+        dataclasses.replace(CFG, plan_heading="sideways")
     with pytest.raises(DiffplanError, match="threads='many'"):
         LearnedPlanner.from_checkpoint(str(run_dir), threads="many")
     with pytest.raises(DiffplanError, match="refine_speed_form='fast': one of paper, one_sided, route"):

@@ -107,11 +107,12 @@ def test_overrides_reach_the_right_config_and_reject_unknown_keys() -> None:
 
 
 def test_the_standard_profile_is_a_budget_for_the_tiny_network() -> None:
-    """``standard`` = the tiny network with PlanTF's state dropout 0.75, PlanTF's perturbation, the
-    start samples repeated, the relative velocity loss, and thousands of optimizer steps on the full
-    real training split (38,065 samples with ``--subjects all``); the last weights are the run's
-    (closed-loop selection on a dozen scenarios measured worse, docs/results.md)."""
-    assert preset("standard") == replace(preset("tiny"), ego_state_dropout=0.75)
+    """``standard`` = the tiny network with PlanTF's state dropout 0.75 and headings from the plan's
+    motion at inference, PlanTF's perturbation, the start samples repeated, the relative velocity
+    loss, and thousands of optimizer steps on the full real training split (38,065 samples with
+    ``--subjects all``); the last weights are the run's (closed-loop selection on a dozen scenarios
+    measured worse, docs/results.md)."""
+    assert preset("standard") == replace(preset("tiny"), ego_state_dropout=0.75, plan_heading="motion")
     std = TRAIN_PRESETS["standard"]
     assert 0.0 < std.perturb_prob < 1.0 and std.select_scenarios == 0 and std.start_repeats == 4
     assert std.loss_weights.velocity == 1.0 and std.loss_weights.velocity_form == "relative"

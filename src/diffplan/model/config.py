@@ -35,6 +35,9 @@ REFINE_CONTEXTS = ("constant", "ego")
 #: "urbandriver" = UrbanDriver's vectorised policy (PointNet subgraphs, one attention layer from the ego),
 #: trained closed loop through a differentiable ego rollout (model.urbandriver); docs/baselines.md
 ARCHITECTURES = ("pluto", "plantf", "diffusion", "urbandriver")
+#: plan_heading: the planner's headings at inference, "model" (the network's) or "motion" (the
+#: direction its positions move where the plan is fast: planning.learned.motion_headings)
+PLAN_HEADINGS = ("model", "motion")
 #: what makes a PlanTF of any size (planTF config/model/planTF.yaml: state_dropout 0.75); the
 #: ``plantf*`` presets and the baselines table's PlanTF row apply it to a PLUTO-sized config.
 #: PlanTF has no decoder layers: 1 is the least the field allows (the checkpoint loader's parameter
@@ -100,6 +103,10 @@ class PlannerModelConfig:
     refine_speed_form: str = "paper"
     refine_hold_heading_below: float = 0.0
     architecture: str = "pluto"  # ARCHITECTURES
+    # the planner's headings at inference, unless its ``heading`` option says otherwise (PLAN_HEADINGS,
+    # planning.learned.motion_headings): ``model``, the ones the network predicts, or ``motion``, the
+    # ones its positions imply where the plan is fast; no weight depends on it
+    plan_heading: str = "model"
     # architecture diffusion only (model.diffusion_planner): DPM-Solver++ steps at inference (Diffusion
     # Planner: 10), how many of the nearest agents are denoised with the ego (10; at most
     # features.num_agents), and the seed of the sampler's initial noise (the same noise every call, so a
@@ -143,7 +150,7 @@ class PlannerModelConfig:
             if not ok:
                 raise DataError("PlannerModelConfig", name, getattr(self, name), "a rate must be in [0, 1)")
         choices = {"refine_categories": REFINE_ABLATIONS, "refine_weight_context": REFINE_CONTEXTS,
-                   "refine_speed_form": SPEED_FORMS, "architecture": ARCHITECTURES}
+                   "refine_speed_form": SPEED_FORMS, "architecture": ARCHITECTURES, "plan_heading": PLAN_HEADINGS}
         for name, known in choices.items():
             if getattr(self, name) not in known:
                 raise DataError("PlannerModelConfig", name, getattr(self, name), f"must be one of {', '.join(known)}")
@@ -295,8 +302,11 @@ PRESETS: dict[str, PlannerModelConfig] = {
     "paper": PlannerModelConfig(),
 }
 # the ``standard`` training profile trains the tiny network (the profile is a training budget) with
-# PlanTF's / PLUTO's ego-state dropout 0.75 (the tiny preset's 0.5 suits its few-minute runs)
-PRESETS["standard"] = replace(PRESETS["tiny"], ego_state_dropout=0.75)
+# PlanTF's / PLUTO's ego-state dropout 0.75 (the tiny preset's 0.5 suits its few-minute runs), and its
+# planner takes its headings from the motion of its positions where it is fast: on the three seeds of
+# B and of E that holds the lane where the model's own headings drift out of it, and on the demo's
+# few-minute model it crashes (docs/results.md, "Recipe E over three seeds", "Headings from motion")
+PRESETS["standard"] = replace(PRESETS["tiny"], ego_state_dropout=0.75, plan_heading="motion")
 # PlanTF sized like ``tiny`` (trains on two CPU cores) and with PlanTF's own sizes (planTF.yaml: dim 128,
 # 4 encoder layers, 8 heads, 6 modes, drop-path 0.2, no dropout)
 PRESETS["plantf-tiny"] = PRESETS["tiny"].with_overrides(PLANTF_OVERRIDES, "PRESETS[plantf-tiny]")

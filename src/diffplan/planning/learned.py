@@ -16,11 +16,13 @@ one and the refined one are simulated and scored with PDM-Closed's scorer, the b
 0.3 × learned probability is driven, and PDM's emergency brake may replace it; ``last_post`` keeps
 the step's decision.
 
-Headings (option ``heading``, default ``model``): ``heading=motion`` turns a plan's headings to
-the direction in which its positions move above 10 m/s, keeps the model's below 5 m/s and blends in
+Headings (option ``heading``, default the checkpoint's ``plan_heading``: ``motion`` for the
+``standard`` profile, ``model`` otherwise): ``heading=motion`` turns a plan's headings to the
+direction in which its positions move above 10 m/s, keeps the model's below 5 m/s and blends in
 between (``motion_headings``). The tracker steers by the headings, and an under-trained model's
-positions and headings can disagree: on B's three seeds it is +8.00 CLS-NR, on the demo's 5-epoch
-model it crashes every scenario (docs/results.md, "Headings from motion").
+positions and headings can disagree: on B's three seeds it is +8.00 CLS-NR, on E's +7.27, on the
+demo's 5-epoch model it crashes every scenario (docs/results.md, "Headings from motion", "Recipe E
+over three seeds").
 
 With a semantic source (M3 / M3*: options ``llm=LLM_RUN`` and ``schedule=NAME``) the model also
 gets F_sem from the frozen LLM behind the complexity-aware scheduler: the LLM runs inside the step
@@ -48,7 +50,7 @@ from numpy.typing import NDArray
 from diffplan.errors import CheckpointError, DiffplanError
 from diffplan.features.batch import PlanningBatch, collate
 from diffplan.geometry import wrap_angle
-from diffplan.model.config import PlannerModelConfig
+from diffplan.model.config import PLAN_HEADINGS, PlannerModelConfig
 from diffplan.model.optimizer.from_batch import BatchRefiner, RefineStats
 from diffplan.model.optimizer.residuals import SPEED_FORMS
 from diffplan.model.planner_model import PlannerModel, PlannerOutput, sanitize_batch
@@ -60,7 +62,7 @@ if TYPE_CHECKING:
     from diffplan.planning.post_pdm import PDMPostProcessor, PostStep
 
 POST_CHOICES = ("none", "pdm")  #: values of the ``post`` option
-HEADING_CHOICES = ("model", "motion")  #: values of the ``heading`` option
+HEADING_CHOICES = PLAN_HEADINGS  #: values of the ``heading`` option
 #: centre displacement per step (m) over which the headings blend from the model's to the motion's: 5 to 10 m/s
 MOTION_BLEND_M = (0.5, 1.0)
 
@@ -126,15 +128,17 @@ class LearnedPlanner(Planner):
 
     def __init__(self, model: PlannerModel, device: str = "cpu", threads: int = 1,
                  semantic: ScheduledSemantics | None = None, refine: bool | None = None,
-                 post: str = "none", heading: str = "model") -> None:
+                 post: str = "none", heading: str | None = None) -> None:
         """``refine``: None follows the model config, True forces the refinement (with the model's
         weight network, or an untrained one if the model has none), False turns it off. ``post``:
         ``none`` drives the model's best candidate, ``pdm`` PLUTO's post-processed choice.
-        ``heading``: ``model`` (default) the headings the model predicts, ``motion`` the ones the
-        plan's positions imply where it is fast (``motion_headings``); for the driven plan and
-        every post candidate."""
+        ``heading``: ``model`` the headings the model predicts, ``motion`` the ones the plan's
+        positions imply where it is fast (``motion_headings``), for the driven plan and every post
+        candidate; None (default) the model config's ``plan_heading``."""
         self.post = _choice("post", post, POST_CHOICES)
-        self.heading = _choice("heading", heading, HEADING_CHOICES)
+        if heading is None:
+            heading = getattr(getattr(model, "cfg", None), "plan_heading", "model")
+        self.heading = _choice("heading", str(heading), HEADING_CHOICES)
         self.model = model.to(device).eval()
         self.refinement = _refinement(model, refine)
         if self.refinement is not None:
@@ -171,7 +175,7 @@ class LearnedPlanner(Planner):
         ``diffplan.model.optimizer.residuals.ResidualConfig``) and ``post`` (none, or pdm: PLUTO's
         rule-based choice among the candidates, see ``diffplan.planning.post_pdm``) and ``heading``
         (model: the model's own; motion: the ones the plan's positions imply where it is fast, see
-        ``motion_headings``)."""
+        ``motion_headings``; default the model config's ``plan_heading``)."""
         from diffplan.training.checkpoint import load_weights
 
         opts = dict(options)
@@ -181,7 +185,7 @@ class LearnedPlanner(Planner):
         schedule = _option(opts, "schedule", str, None)
         refine = _switch(_option(opts, "refine", str, "auto"))
         post = _choice("post", _option(opts, "post", str, "none"), POST_CHOICES)
-        heading = _choice("heading", _option(opts, "heading", str, "model"), HEADING_CHOICES)
+        heading = _option(opts, "heading", str, None)
         speed_form = _option(opts, "refine_speed_form", str, None)
         if opts:
             raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
@@ -192,6 +196,7 @@ class LearnedPlanner(Planner):
                 raise DiffplanError(f"learned planner option refine_speed_form={speed_form!r}: "
                                     f"one of {', '.join(SPEED_FORMS)}")
             cfg = replace(cfg, refine_speed_form=speed_form)
+        heading = _choice("heading", cfg.plan_heading if heading is None else heading, HEADING_CHOICES)
         model = PlannerModel(cfg)
         try:
             model.load_state_dict(weights, strict=True)

@@ -97,7 +97,8 @@ class ClosedLoopSelection(Callback):
         scores = []
         try:
             for scenario in self.scenarios:
-                planner = LearnedPlanner(clone, threads=0)  # 0: keep the training process's threads
+                # 0: keep the training process's threads; the headings of the model config (plan_heading)
+                planner = LearnedPlanner(clone, threads=0)
                 try:
                     scores.append(evaluate_planner(scenario, planner, self.sim)[0].score)
                 finally:
