@@ -120,6 +120,9 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=int, help="stop after this many optimizer steps")
     p.add_argument("--checkpoint-every", type=int, help="optimizer steps between resumable checkpoints")
     p.add_argument("--devices", type=int, default=1, help="> 1 trains with DDP")
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch's CPU threads for this run (0: torch's default, one per core; 1 for each of "
+                        "several runs side by side: two runs of two threads on two cores crawl)")
     p.add_argument("--accelerator", choices=("cpu", "gpu", "auto"), default="auto")
     p.add_argument("--resume", action="store_true", help="continue the run in -o from its last checkpoint")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="any model/training setting (repeatable)")

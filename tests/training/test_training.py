@@ -476,6 +476,21 @@ def test_resume_with_a_malformed_run_config_is_one_line(cache: Path, tmp_path: P
         assert err.count("\n") == 1 and "config.json" in err, err
 
 
+def test_train_threads_sets_torchs_threads_for_the_run(cache: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["train", "--data", str(cache), "--no-progress", "--max-steps", "1", "--batch-size", "8",
+            "--set", "dim=32", "--set", "fourier_bands=8", "--set", "num_modes=4"]
+    assert main([*args, "-o", str(tmp_path / "bad"), "--threads", "-1"]) == 2
+    assert "--threads -1" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        assert main([*args, "-o", str(tmp_path / "one"), "--threads", "1"]) == 0
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_run_that_failed_on_its_data_can_simply_be_rerun(cache: Path, tmp_path: Path,
                                                            capsys: pytest.CaptureFixture[str]) -> None:
     """A train that fails on bad data leaves RUN/config.json but no checkpoint: not a started run."""

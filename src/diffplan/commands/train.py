@@ -38,6 +38,12 @@ def train_cmd(args: argparse.Namespace) -> int:
             overrides[key] = value
     if not args.data.exists():
         raise DiffplanError(f"--data {args.data}: no such feature cache (build one with `diffplan dataset build`)")
+    if args.threads < 0:
+        raise DiffplanError(f"--threads {args.threads}: must be 0 (torch's default) or a number of threads")
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     result = train(args.preset, args.data, args.output, overrides, resume=args.resume, devices=args.devices,
                    accelerator=args.accelerator, progress=not args.no_progress)
     if not result.is_global_zero:  # DDP: one report, from rank 0
