@@ -6,7 +6,15 @@ CLI can print one line that tells the user exactly what to fix.
 
 from __future__ import annotations
 
+import tokenize
+import zipfile
+import zlib
 from pathlib import Path
+
+#: what reading a damaged ``.npy`` / ``.npz`` with numpy raises besides OSError and ValueError: a
+#: broken zip, a truncated stream, and numpy's parse of a garbled array header (ast, then tokenize)
+NPY_READ_ERRORS: tuple[type[BaseException], ...] = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile,
+                                                    zlib.error, SyntaxError, tokenize.TokenError)
 
 
 class DiffplanError(Exception):

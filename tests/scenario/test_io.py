@@ -128,6 +128,20 @@ def test_member_sizes_are_checked_before_reading(tmp_path: Path, monkeypatch: py
     assert _error(p).field == "file"
 
 
+def test_a_garbled_npy_header_is_one_data_error(tmp_path: Path) -> None:
+    """numpy parses a version-1 header that is not a literal again through ``tokenize``, which
+    raises its own TokenError on an unclosed bracket (found by the SUMO archive fuzz test)."""
+    p = _archive(tmp_path)
+    members = _members(p)
+    good = _npy(np.zeros(2))
+    size = int.from_bytes(good[8:10], "little")  # version 1.0: a 2-byte header length, then the header
+    garbled = b"{'descr': '<f8', 'fortran_order': False, 'shape{yn), }"
+    members["track_x.npy"] = good[:10] + garbled.ljust(size - 2) + b"\n{" + good[10 + size:]
+    _rewrite(p, members)
+    err = _error(p)
+    assert err.field == "file" and "not a readable scenario archive" in err.reason
+
+
 def test_object_arrays_are_refused(tmp_path: Path) -> None:
     p = _archive(tmp_path)
     members = _members(p)

@@ -316,7 +316,7 @@ def save_rollout(sim_log: SimulationLog, path: Path) -> Path:
 
 def load_rollout(path: Path, scenario: Scenario) -> SimulationLog:
     """The SimulationLog saved by :func:`save_rollout` for ``scenario``."""
-    from diffplan.errors import DataError
+    from diffplan.errors import NPY_READ_ERRORS, DataError
 
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -326,7 +326,7 @@ def load_rollout(path: Path, scenario: Scenario) -> SimulationLog:
                                                       "steering_angle")})
         agents = AgentTracks(**{f: d[f"agents_{f}"] for f in ("ids", "types", "x", "y", "heading", "vx", "vy",
                                                               "length", "width", "valid")})
-    except (OSError, KeyError, ValueError) as exc:
+    except NPY_READ_ERRORS as exc:
         raise DataError(path, "rollout", path.name, f"not a readable rollout archive ({exc})") from None
     if header["scenario_id"] != scenario.id:
         raise DataError(path, "scenario_id", header["scenario_id"], f"rollout is not of scenario {scenario.id}")

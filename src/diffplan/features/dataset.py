@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from diffplan.errors import DataError
+from diffplan.errors import NPY_READ_ERRORS, DataError
 from diffplan.features.batch import FeatureConfig, PlanningBatch, PlanningFeatures, collate
 from diffplan.features.builder import features_from_scenario
 from diffplan.scenario.augmentation import (
@@ -472,7 +472,7 @@ class CachedDataset(Dataset[PlanningFeatures]):
         try:
             with np.load(path, allow_pickle=False) as z:
                 arrays = {name: z[name] for name in _FIELDS}
-        except (OSError, KeyError, ValueError) as exc:
+        except NPY_READ_ERRORS as exc:
             raise DataError(path, "chunk", info["file"], f"unreadable ({exc}); {REBUILD}") from exc
         if any(len(a) != info["num_samples"] for a in arrays.values()):
             raise DataError(path, "num_samples", info["num_samples"], f"chunk length mismatch; {REBUILD}")

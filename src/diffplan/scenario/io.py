@@ -14,7 +14,6 @@ import math
 import os
 import tempfile
 import zipfile
-import zlib
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, cast
@@ -24,7 +23,7 @@ import shapely
 from numpy.typing import NDArray
 from shapely.errors import GEOSException
 
-from diffplan.errors import DataError
+from diffplan.errors import NPY_READ_ERRORS, DataError
 from diffplan.scenario.datatypes import (
     AgentTracks,
     DataValidationError,
@@ -122,6 +121,9 @@ MEMBERS = ("header", "timestamps", "track_ids", "track_types", "light_states",
 MAX_MEMBER_BYTES = 1 << 30
 MAX_TOTAL_BYTES = 2 << 30
 _NPY_HEADER_MAX = 10_000
+#: what a damaged archive raises while it is read, besides our own DataError
+_ARCHIVE_ERRORS: tuple[type[BaseException], ...] = (*NPY_READ_ERRORS, zipfile.LargeZipFile, NotImplementedError,
+                                                    RuntimeError)
 
 
 def _read_member(path: Path, z: zipfile.ZipFile, info: zipfile.ZipInfo) -> NDArray[Any]:
@@ -188,8 +190,7 @@ def load_scenario(path: str | Path) -> Scenario:
         data = _read_archive(path)
     except DataError:
         raise
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, zlib.error, EOFError, OSError, ValueError, NotImplementedError,
-            RuntimeError) as exc:
+    except _ARCHIVE_ERRORS as exc:
         raise DataError(path, "file", path.name, f"not a readable scenario archive ({exc})") from None
     except MemoryError:
         raise DataError(path, "file", path.name, "declares arrays too large to load") from None
