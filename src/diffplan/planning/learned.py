@@ -138,7 +138,7 @@ class LearnedPlanner(Planner):
         self.post = _choice("post", post, POST_CHOICES)
         if heading is None:
             heading = getattr(getattr(model, "cfg", None), "plan_heading", "model")
-        self.heading = _choice("heading", str(heading), HEADING_CHOICES)
+        self.heading = _choice("heading", heading, HEADING_CHOICES)
         self.model = model.to(device).eval()
         self.refinement = _refinement(model, refine)
         if self.refinement is not None:
@@ -196,7 +196,6 @@ class LearnedPlanner(Planner):
                 raise DiffplanError(f"learned planner option refine_speed_form={speed_form!r}: "
                                     f"one of {', '.join(SPEED_FORMS)}")
             cfg = replace(cfg, refine_speed_form=speed_form)
-        heading = _choice("heading", cfg.plan_heading if heading is None else heading, HEADING_CHOICES)
         model = PlannerModel(cfg)
         try:
             model.load_state_dict(weights, strict=True)

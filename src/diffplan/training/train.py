@@ -197,7 +197,7 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
     module = PlannerModule(model_cfg.to_dict(), train_cfg.to_dict())
     ckpt = latest_checkpoint(run / "checkpoints") if resume else None
     with warnings.catch_warnings():
-        # on one device the data module resumes mid-epoch itself (``PlanningDataModule._resume_batches``)
+        # on one device the data module resumes mid-epoch itself (``PlanningDataModule._resumed_batches``)
         own = devices == 1 and isinstance(dm, PlanningDataModule)
         resumed = (".*Checkpoint directory .* exists and is not empty.*",
                    *((".*resuming from a checkpoint that ended before the epoch ended.*",) if own else ()))

@@ -15,6 +15,8 @@ everything else acts per point) at a fraction of the cost for the 4-point agents
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch
@@ -98,10 +100,22 @@ class LocalSubgraph(nn.Module):
         return out.reshape(b, n, d)
 
 
-def _lookup(codes: Tensor, table: dict[int, int], default: int) -> Tensor:
-    """``table[code]`` for every element of ``codes``, ``default`` for a code the table does not name."""
-    lut = torch.full((max(table) + 1,), default, dtype=torch.long, device=codes.device)
-    lut[torch.tensor(list(table), device=codes.device)] = torch.tensor(list(table.values()), device=codes.device)
+def _table(codes: Mapping[Any, int], default: int) -> Tensor:
+    """A lookup table indexed by an enum's value: ``codes[value]``, ``default`` where it names none."""
+    lut = torch.full((max(int(k) for k in codes) + 1,), default, dtype=torch.long)
+    for key, code in codes.items():
+        lut[int(key)] = code
+    return lut
+
+
+#: polyline type by agent class and by lane light, built once (``polyline_types`` runs every call)
+_AGENT_TYPES = _table(AGENT_OF_TYPE, AGENT_OTHER)
+_LANE_TYPES = _table(LANE_OF_LIGHT, LANE_OF_LIGHT[LightState.UNKNOWN])
+
+
+def _lookup(codes: Tensor, lut: Tensor, default: int) -> Tensor:
+    """``lut[code]`` for every element of ``codes``, ``default`` for a code outside the table."""
+    lut = lut.to(codes.device)
     known = (codes >= 0) & (codes < len(lut))
     return torch.where(known, lut[codes.clamp(0, len(lut) - 1)], default)
 
@@ -110,9 +124,8 @@ def polyline_types(batch: PlanningBatch) -> Tensor:
     """(B, N) the type index of every polyline: the ego, the agents by class, the lanes by their light,
     the crosswalks. Frame-independent, so one per batch serves every call of an unroll."""
     b, dev = batch.batch_size, batch.agent_type.device
-    agents = _lookup(batch.agent_type.long(), {int(k): v for k, v in AGENT_OF_TYPE.items()}, AGENT_OTHER)
-    lanes = _lookup(batch.lane_light.long(), {int(k): v for k, v in LANE_OF_LIGHT.items()},
-                    LANE_OF_LIGHT[LightState.UNKNOWN])
+    agents = _lookup(batch.agent_type.long(), _AGENT_TYPES, AGENT_OTHER)
+    lanes = _lookup(batch.lane_light.long(), _LANE_TYPES, LANE_OF_LIGHT[LightState.UNKNOWN])
     walks = torch.full(batch.crosswalk_valid.shape, CROSSWALK, dtype=torch.long, device=dev)
     return torch.cat([torch.full((b, 1), EGO, dtype=torch.long, device=dev), agents, lanes, walks], dim=1)
 
