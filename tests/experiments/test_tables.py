@@ -26,7 +26,7 @@ def outcomes(cells: list[Cell], score: dict[tuple[str, int | None], float]) -> l
 
 
 def test_components_table_in_paper_layout(tmp_path: Path) -> None:
-    cells = table_cells("components", 3)
+    cells = [c for c in table_cells("components", 3) if not c.variant.endswith("(SmolLM2)")]  # as if not installed
     order = ["M0", "M1", "M1+Opt", "M2", "M3*", "M3"]
     scores = {(c.variant, c.seed): 50.0 + 10 * order.index(c.variant) + 2 * (c.seed or 0) for c in cells}
     md = write_table(TABLES["components"], outcomes(cells, scores), tmp_path,
@@ -35,7 +35,8 @@ def test_components_table_in_paper_layout(tmp_path: Path) -> None:
     assert "test cpu, 2 cores" in md
     md = md[md.index("reactive (CLS-R)"):]  # the paper's half
     lines = [ln for ln in md.splitlines() if ln.startswith("| M") and not ln.startswith("| Model")]
-    assert [ln.split("|")[1].strip() for ln in lines] == order
+    assert [ln.split("|")[1].strip() for ln in lines] == [*order, "M3 (SmolLM2)"]
+    assert [c.strip() for c in lines[-1].split("|")[3:5]] == ["-", "-"]  # a row without outcomes reads "-"
     m0 = [c.strip() for c in lines[0].split("|")[1:-1]]
     # seeds 0, 1, 2 -> 50, 52, 54: mean 52, sample std 2; metric columns +10; paper 60.43
     assert m0 == ["M0", "IL Planner", "52.00 ± 2.00", "-", *["62.0 ± 2.0"] * 7, "3", "60.43"]  # no scenario scores

@@ -49,6 +49,8 @@ class LLMOptions:
     batch_size: int = 16
     max_steps: int = -1
     seed: int = 0
+    pretrained: str | None = None  # a registered pretrained LLM (LoRA) instead of ``preset``
+    val_samples: int = -1  # val samples scored per epoch (-1: all)
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,8 @@ class Profile:
     preset: str = "tiny"
     train: tuple[tuple[str, Any], ...] = (("epochs", 10), ("batch_size", 32), ("warmup_epochs", 1.0))
     llm: LLMOptions = field(default_factory=LLMOptions)
+    #: the stage-1 budget of a pretrained LLM's rows (LoRA steps of a 135M model, not epochs)
+    pretrained_llm: LLMOptions = field(default_factory=lambda: LLMOptions(epochs=1, max_steps=300, val_samples=256))
     sample_every: int = 10
     max_scenarios: int = 0
     per_type: int = 20
@@ -70,7 +74,20 @@ class Profile:
 
 FULL = Profile("full")
 QUICK = Profile("quick", train=(("epochs", 1), ("batch_size", 32), ("warmup_epochs", 0.0)),
-                llm=LLMOptions(epochs=1, batch_size=16, max_steps=4), max_scenarios=2, sim_steps=60)
+                llm=LLMOptions(epochs=1, batch_size=16, max_steps=4),
+                pretrained_llm=LLMOptions(epochs=1, batch_size=4, max_steps=2, val_samples=8), max_scenarios=2,
+                sim_steps=60)
+
+#: the real pretrained LLM's rows (components, schedules) carry this suffix
+SMOLLM2 = " (SmolLM2)"
+
+
+def _smollm2_absent() -> str:
+    """Why the SmolLM2 rows cannot run here ('' when they can)."""
+    from diffplan.model.semantics.pretrained import REGISTRY, available
+
+    entry = REGISTRY["smollm2"]
+    return "" if available(entry) else f"needs the {entry.distribution} package: {entry.install_hint}"
 
 
 @dataclass(frozen=True)
@@ -177,6 +194,8 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
         Row("M2", "M1 + Diff. Opt.", _p(r=75.19)),
         Row("M3*", "M2 + AsyncLLM w/o adaptive gate", _p(r=76.45)),
         Row("M3", "M2 + AsyncLLM (Ours)", _p(r=78.29)),
+        # ours, not in the paper: the paper's pretrained LLaMA + LoRA in place of the randomly initialised `small`
+        Row("M3" + SMOLLM2, "M3 with pretrained SmolLM2-135M-Instruct + LoRA as the LLM", absent=_smollm2_absent()),
     ), label_header="Model"),
     TableDef("residuals", "Ablation: residual categories of the differentiable optimizer (CLS-R)", R, "metrics", (
         Row("R0", "None, full residual set", _p(r=75.19)),
@@ -190,6 +209,10 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
         Row("fixed-9", "Fixed medium frequency LLM, 9 frames", _p(r=76.74, ms=155)),
         Row("fixed-29", "Fixed low frequency LLM, 29 frames", _p(r=75.33, ms=126)),
         Row("adaptive", "Complexity-aware AsyncLLM, adaptive", _p(r=78.29, ms=172)),
+        *(Row(v + SMOLLM2, f"{label}, pretrained SmolLM2-135M-Instruct + LoRA", absent=_smollm2_absent())
+          for v, label in (("every-step", "Synchronous LLM"), ("fixed-3", "Fixed LLM, 3 frames"),
+                           ("fixed-9", "Fixed LLM, 9 frames"), ("fixed-29", "Fixed LLM, 29 frames"),
+                           ("adaptive", "Complexity-aware AsyncLLM"))),
     ), label_header="Model, interval"),
     TableDef("scheduler", "Ablation: the complexity-aware scheduler (CLS-R, runtime per planning step)", R,
              "runtime", (
@@ -239,7 +262,8 @@ BASELINE_RECIPES: dict[str, dict[str, Any]] = {
 def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple[str, ...], *,
              augment: str = "interaction", radius: float = 50.0, refine: bool = False, categories: str = "R0",
              llm: bool = False, gate: bool = True, schedule: str = "adaptive", infer_refine: bool = False,
-             post: str = "none", plantf: bool = False, diffusion: bool = False, urbandriver: bool = False) -> Cell:
+             post: str = "none", plantf: bool = False, diffusion: bool = False, urbandriver: bool = False,
+             llm_model: str | None = None) -> Cell:
     """A learned-planner cell: the M0..M3 ladder, its ablations and the learned baselines are
     switches of this one recipe.
 
@@ -248,7 +272,8 @@ def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple
     post-processing at inference (``pdm``: PLUTO's); ``plantf`` trains PlanTF's network (with its
     state dropout and state perturbation) instead of PLUTO's, ``diffusion`` Diffusion Planner's
     (with its state perturbation), ``urbandriver`` UrbanDriver's (unrolled as the ``urbandriver-tiny``
-    preset; no state perturbation: l5kit perturbs only its open-loop model's samples).
+    preset; no state perturbation: l5kit perturbs only its open-loop model's samples). ``llm_model``
+    names a registered pretrained LLM (LoRA, ``profile.pretrained_llm``) for the semantic branch.
     """
     data = DataOptions(augment=augment, radius=radius, seed=seed if augment == "random" else 0,
                        sample_every=profile.sample_every)
@@ -275,7 +300,8 @@ def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple
         from diffplan.model.semantics.encoder import FEATURE_DIM
 
         train.update(semantic_dim=FEATURE_DIM, semantic_gate=gate)
-        llm_options = replace(profile.llm, seed=seed)
+        llm_options = (replace(profile.pretrained_llm, seed=seed, pretrained=llm_model) if llm_model is not None
+                       else replace(profile.llm, seed=seed))
         options["schedule"] = schedule
     return Cell(table, variant, seed, "learned", modes, data=data, llm=llm_options, preset=profile.preset,
                 train=tuple(sorted(train.items())), options=tuple(sorted(options.items())))
@@ -300,13 +326,16 @@ def _row_cells(table: TableDef, row: Row, seeds: tuple[int, ...], profile: Profi
             ladder: dict[str, dict[str, Any]] = {"M0": {"augment": "none"}, "M1": {},
                                                  "M1+Opt": {"infer_refine": True}, "M2": {"refine": True},
                                                  "M3*": {"refine": True, "llm": True, "gate": False},
-                                                 "M3": {"refine": True, "llm": True}}
+                                                 "M3": {"refine": True, "llm": True},
+                                                 "M3" + SMOLLM2: {"refine": True, "llm": True, "llm_model": "smollm2"}}
             kwargs = ladder[v]
             cell = _learned(t, v, s, profile, modes, **kwargs)
         elif t == "residuals":
             cell = _learned(t, v, s, profile, modes, refine=True, categories=v)
         elif t in ("schedules", "scheduler"):
-            cell = _learned(t, v, s, profile, modes, refine=True, llm=True, schedule=v)
+            real = v.endswith(SMOLLM2)
+            cell = _learned(t, v, s, profile, modes, refine=True, llm=True, schedule=v.removesuffix(SMOLLM2),
+                            llm_model="smollm2" if real else None)
         elif v in ("random", "interaction"):
             cell = _learned(t, v, s, profile, modes, augment=v)
         else:

@@ -142,9 +142,9 @@ def train_llm(job: LLMJob) -> str:
         except (DiffplanError, OSError, KeyError, ValueError):
             shutil.rmtree(run)  # a broken or foreign run: train it again
     opts = job.llm
-    train_alignment(job.data_dir, run, preset=opts.preset,
+    train_alignment(job.data_dir, run, preset=opts.preset, pretrained=opts.pretrained,
                     cfg=AlignConfig(epochs=opts.epochs, batch_size=opts.batch_size, max_steps=opts.max_steps,
-                                    seed=opts.seed))
+                                    seed=opts.seed, val_samples=opts.val_samples))
     return str(run)
 
 

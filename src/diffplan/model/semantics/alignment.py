@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -36,7 +37,8 @@ from torch import Tensor, nn
 from diffplan.errors import DataError
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.semantics.encoder import FEATURE_DIM, SemanticEncoder, scene_config, training_instructions
-from diffplan.model.semantics.llm import LLMConfig, config_of, count_parameters, llm_preset
+from diffplan.model.semantics.llm import LLMConfig, LoRASettings, config_of, count_parameters, llm_preset
+from diffplan.model.semantics.pretrained import REGISTRY, resolve
 from diffplan.model.semantics.run import EncoderSpec, build_encoder, save_run
 
 ACCELERATE, KEEP, DECELERATE = 0, 1, 2
@@ -44,6 +46,7 @@ DECISION_STEP = 5  #: a at +0.5 s (future index 4 is t = 0.5 s)
 DECISION_THRESHOLD = 0.1  #: m²/s³ on v_now · a
 HEAD_HIDDEN = 256
 IGNORE = -100
+PROGRESS_EVERY_S = 60.0  #: a progress line at most this often between epochs
 DT = 0.1
 
 
@@ -146,11 +149,13 @@ class AlignConfig:
     grad_clip: float = 1.0
     seed: int = 0
     max_steps: int = -1  # -1: all epochs
+    val_samples: int = -1  # -1: the whole val split; else this many, evenly spaced (a big LLM's epoch end)
 
     def __post_init__(self) -> None:
         ok = {"epochs": self.epochs >= 1, "batch_size": self.batch_size >= 1, "lr": self.lr > 0,
               "warmup_fraction": 0 <= self.warmup_fraction < 1, "grad_clip": self.grad_clip > 0,
-              "min_lr_ratio": 0 <= self.min_lr_ratio <= 1}
+              "min_lr_ratio": 0 <= self.min_lr_ratio <= 1,
+              "val_samples": self.val_samples == -1 or self.val_samples >= 1}
         for name, good in ok.items():
             if not good:
                 raise DataError("AlignConfig", name, getattr(self, name), "out of range")
@@ -230,12 +235,18 @@ def evaluate_alignment(encoder: SemanticEncoder, heads: AlignmentHeads, loader: 
 
 
 def train_alignment(data_dir: Path | str, out_dir: Path | str, preset: str = "small", pretrained: str | None = None,
-                    dtype: str = "float16", cfg: AlignConfig = AlignConfig(), llm_config: LLMConfig | None = None,
-                    log: Callable[[str], None] | None = None) -> AlignResult:
+                    dtype: str | None = None, cfg: AlignConfig = AlignConfig(), llm_config: LLMConfig | None = None,
+                    log: Callable[[str], None] | None = None, lora: LoRASettings | None = None) -> AlignResult:
     """Stage 1 on a feature cache's train split (val split for the metrics); writes ``out_dir``.
 
     ``preset`` picks the LLM config (random weights, all trained) unless ``pretrained`` names a
-    local checkpoint (LoRA); ``llm_config`` overrides the preset's sizes."""
+    registered pretrained model (``smollm2``) or a local checkpoint directory (LoRA with ``lora``;
+    by default a registered model's targets, or AsyncDriver's seven projections for a directory;
+    ``dtype`` by default the registered model's, float16 for a directory); ``llm_config``
+    overrides the preset's sizes."""
+    from torch.utils.data import DataLoader, Subset
+
+    from diffplan.features.batch import collate
     from diffplan.features.dataset import CachedDataset, make_loader
     from diffplan.training.module import WarmupCosine
 
@@ -245,8 +256,14 @@ def train_alignment(data_dir: Path | str, out_dir: Path | str, preset: str = "sm
     train_set, val_set = CachedDataset(data_dir, "train"), CachedDataset(data_dir, "val")
     if len(train_set) == 0:
         raise DataError(data_dir, "split", "train", "no training samples")
+    entry = REGISTRY.get(pretrained) if pretrained is not None else None
+    if lora is None:
+        lora = LoRASettings(targets=entry.lora_targets) if entry is not None else LoRASettings()
     spec = EncoderSpec(llm=llm_config or llm_preset(preset), scene=scene_config(train_set.cfg),
-                       preset=preset if pretrained is None else "pretrained", pretrained=pretrained, dtype=dtype)
+                       preset=preset if pretrained is None else "pretrained", pretrained=pretrained,
+                       dtype=dtype or (entry.dtype if entry is not None else "float16"), lora=lora)
+    if pretrained is not None:
+        resolve(pretrained, log=log)  # a registered model is converted once, before the clock starts
     torch.manual_seed(cfg.seed)
     encoder = build_encoder(spec)
     if pretrained is not None:  # record the checkpoint's own sizes, not a preset's
@@ -255,13 +272,19 @@ def train_alignment(data_dir: Path | str, out_dir: Path | str, preset: str = "sm
     both = nn.ModuleList([encoder, heads])
     opt = torch.optim.AdamW(parameter_groups(both, cfg.weight_decay), lr=cfg.lr)
     loader = make_loader(train_set, batch_size=cfg.batch_size, shuffle=True, seed=cfg.seed)
-    val_loader = make_loader(val_set, batch_size=cfg.batch_size, shuffle=False) if len(val_set) else None
+    val_loader: Any = None
+    if len(val_set):
+        picked: Any = val_set
+        if 0 < cfg.val_samples < len(val_set):
+            picked = Subset(val_set, np.linspace(0, len(val_set) - 1, cfg.val_samples).round().astype(int).tolist())
+        val_loader = DataLoader(picked, batch_size=cfg.batch_size, shuffle=False, collate_fn=collate)
     total = cfg.epochs * len(loader) if cfg.max_steps < 0 else min(cfg.max_steps, cfg.epochs * len(loader))
     sched = torch.optim.lr_scheduler.LambdaLR(opt, WarmupCosine(round(total * cfg.warmup_fraction), total,
                                                                 cfg.min_lr_ratio))
     trainable = [p for p in both.parameters() if p.requires_grad]
     history: list[dict[str, float]] = []
     step, t0, epoch = 0, time.perf_counter(), 0
+    shown_at = t0
     encoder.train()
     heads.train()
     for epoch in range(1, cfg.epochs + 1):
@@ -274,6 +297,10 @@ def train_alignment(data_dir: Path | str, out_dir: Path | str, preset: str = "sm
             opt.step()
             sched.step()
             step += 1
+            if log is not None and time.perf_counter() - shown_at >= PROGRESS_EVERY_S:
+                shown_at = time.perf_counter()
+                log(f"step {step}/{total}, loss {float(terms['total'].detach()):.4g}, "
+                    f"{(shown_at - t0) / step:.2f} s/step")
             for k, v in terms.items():
                 mean.add(k, float(v.detach()) * batch.batch_size, batch.batch_size)
             for k, (s, n) in alignment_accuracy(out, labels).items():

@@ -12,6 +12,10 @@ Sequence layout per sample (AsyncDriver: the projected scene right after ``<map>
 
     <bos> system prompt ... Scene: <map> [scene tokens] </map> Route guidance: {instructions} Summary: <eos>
 
+or, for a tokenizer with a chat template (a pretrained instruct model, ``PromptTokenizer.frame``),
+the same text as a system and a user message followed by the assistant turn's header, f_sem then
+being the state of that header's last token.
+
 Text tokens are embedded by the LLM's embedding table; the scene tokens (B, N, D_scene) go through a
 bias-free Linear to the LLM width. Padded scene tokens (mask False) are dropped, not masked: every
 sample's sequence is packed (prefix, its real scene tokens, its suffix), right-padded to the batch's
@@ -113,7 +117,8 @@ class SemanticEncoder(nn.Module):
         self.scene_proj = nn.Linear(scene_cfg.dim, width, bias=False)  # AsyncDriver's map_adapter
         self.adapter = nn.Linear(width, feature_dim)  # Eq. 6
         self.feature_dim = feature_dim
-        prefix = [tokenizer.bos_id, *tokenizer.encode(prompt.prefix())]
+        self.frame = tokenizer.frame(prompt)
+        prefix = [tokenizer.bos_id] * self.frame.bos + tokenizer.encode(self.frame.prefix)
         if prefix[-1] != tokenizer.map_open_id:
             raise ValueError("the prompt prefix does not end with the <map> token")
         self.prefix_ids = prefix
@@ -126,7 +131,7 @@ class SemanticEncoder(nn.Module):
     def _suffix_ids(self, instruction: str) -> list[int]:
         ids = self._suffixes.get(instruction)
         if ids is None:
-            ids = [*self.tokenizer.encode(self.prompt.split(instruction)[1]), self.tokenizer.eos_id]
+            ids = self.tokenizer.encode(self.frame.suffix_text(instruction)) + [self.tokenizer.eos_id] * self.frame.eos
             self._suffixes[instruction] = ids
             if len(self._suffixes) > _SUFFIX_CACHE:
                 self._suffixes.popitem(last=False)

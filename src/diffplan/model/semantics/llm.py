@@ -7,10 +7,11 @@ Two ways to get one, both offline (no hub access anywhere: ``HF_HUB_OFFLINE=1`` 
   on two CPU cores, all its weights are trained: LoRA on random weights would learn nothing) and
   ``llama-100m`` (~110M parameters with LLaMA's 32k vocabulary, for timing). Both use the project's
   tokenizer.
-- ``load_pretrained(path)``: a LOCAL Hugging Face checkpoint directory (e.g. a LLaMA-series model)
-  in half precision, with its own tokenizer extended by ``<map>`` / ``</map>`` and adapted with LoRA
-  through ``peft`` (AsyncDriver: r = 8, α = 32, dropout 0.05 on q/k/v/o/gate/up/down); only the
-  LoRA weights train.
+- ``load_pretrained(path)``: a LOCAL Hugging Face checkpoint directory (e.g. a LLaMA-series model,
+  or the converted copy of a registered one such as SmolLM2-135M-Instruct, ``pretrained``) in the
+  given precision, with its own tokenizer (and chat template) extended by ``<map>`` / ``</map>``
+  and adapted with LoRA through ``peft`` (AsyncDriver: r = 8, α = 32, dropout 0.05 on
+  q/k/v/o/gate/up/down by default); only the LoRA weights train.
 
 Attention is SDPA. The semantic encoder calls the decoder stack (``backbone``) and never the LM
 head: only hidden states are needed.
@@ -148,7 +149,8 @@ def checkpoint_identity(path: Path) -> dict[str, Any]:
 def load_pretrained(path: Path | str, dtype: torch.dtype = torch.float16,
                     lora: LoRASettings = LoRASettings()) -> tuple[nn.Module, PromptTokenizer]:
     """A local Hugging Face LLaMA checkpoint in ``dtype`` with LoRA adapters (only they train) and
-    its tokenizer extended by the scene markers (new embedding rows drawn around the old rows' mean)."""
+    its tokenizer extended by the scene markers (their embedding rows built from the base
+    tokenizer's pieces of each marker)."""
     _offline()
     from peft import LoraConfig, get_peft_model
     from transformers import AutoConfig, AutoTokenizer, LlamaForCausalLM
@@ -170,8 +172,15 @@ def load_pretrained(path: Path | str, dtype: torch.dtype = torch.float16,
     model = LlamaForCausalLM.from_pretrained(str(p), dtype=dtype, local_files_only=True, attn_implementation="sdpa")
     missing = [t for t in (MAP_OPEN, MAP_CLOSE) if t not in tok.get_vocab()]
     if missing:
+        # each new marker's embedding: the mean of the rows of the pieces the base tokenizer cut
+        # it into ("<", "map", ">"), so the two differ and a reload rebuilds them exactly
+        pieces = {t: tok(t, add_special_tokens=False)["input_ids"] for t in missing}
         tok.add_special_tokens({"additional_special_tokens": missing})
-        model.resize_token_embeddings(len(tok), mean_resizing=True)
+        model.resize_token_embeddings(len(tok), mean_resizing=False)
+        table: Any = model.get_input_embeddings().weight
+        with torch.no_grad():
+            for t, ids in pieces.items():
+                table[tok.convert_tokens_to_ids(t)] = table[ids].float().mean(0).to(table.dtype)
     peft_cfg = LoraConfig(r=lora.r, lora_alpha=lora.alpha, lora_dropout=lora.dropout,
                           target_modules=list(lora.targets), bias="none")
     peft_model: nn.Module = get_peft_model(model, peft_cfg)

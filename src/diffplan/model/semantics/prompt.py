@@ -66,6 +66,13 @@ class PromptConfig:
         before, after = self.template.split(MAP_OPEN + MAP_CLOSE)
         return before.format(system=self.system) + MAP_OPEN, MAP_CLOSE + after.format(navigation=navigation)
 
+    def chat_messages(self, navigation: str) -> list[dict[str, str]]:
+        """The prompt as chat messages: ``system`` is the system message, the template without its
+        ``{system}`` placeholder the user message."""
+        before, after = self.template.split("{system}")
+        user = (before + after).strip().replace("{navigation}", navigation)
+        return [{"role": "system", "content": self.system}, {"role": "user", "content": user}]
+
     def prefix(self) -> str:
         """The part before the scene tokens (the same for every sample)."""
         return self.split("")[0]

@@ -1,11 +1,12 @@
 """An LLM run directory: how a trained semantic encoder is stored and rebuilt. Nothing is pickled.
 
-    LLM_RUN/config.json              what builds the encoder (LLM preset or local checkpoint, LLM
+    LLM_RUN/config.json              what builds the encoder (LLM preset, registered pretrained model
+                                     or local checkpoint, with its checksums or file sizes; LLM
                                      config, scene-encoder config, prompt, feature width, tokenizer
                                      hash), the alignment settings and the metrics
     LLM_RUN/semantic.safetensors     the trained tensors: scene encoder, scene projection, adapter,
                                      alignment heads, and the LLM (all of it for a preset; only the
-                                     LoRA weights for a local checkpoint)
+                                     LoRA adapter for a pretrained base)
     LLM_RUN/tokenizer.json           the project tokenizer the run used (preset runs)
 
 A run is written into a temporary sibling directory and renamed into place. ``run_digest`` (sha256
@@ -40,6 +41,8 @@ from diffplan.model.semantics.llm import (
     load_pretrained,
     parse_dtype,
 )
+from diffplan.model.semantics.pretrained import REGISTRY, resolve
+from diffplan.model.semantics.pretrained import identity as registered_identity
 from diffplan.model.semantics.prompt import PromptConfig
 from diffplan.model.semantics.tokenizer import PromptTokenizer
 
@@ -57,8 +60,9 @@ ENCODER_PREFIX, HEADS_PREFIX = "encoder.", "heads."
 class EncoderSpec:
     """Everything that builds a ``SemanticEncoder`` (before its trained weights are loaded).
 
-    ``preset`` names the LLM config (random init, project tokenizer) unless ``pretrained`` is the
-    path of a local Hugging Face checkpoint (loaded in ``dtype`` with LoRA)."""
+    ``preset`` names the LLM config (random init, project tokenizer) unless ``pretrained`` names a
+    registered pretrained model (``pretrained.REGISTRY``, e.g. ``smollm2``) or is the path of a
+    local Hugging Face checkpoint (either loaded in ``dtype`` with LoRA)."""
 
     llm: LLMConfig
     scene: PlannerModelConfig
@@ -89,10 +93,18 @@ class EncoderSpec:
             raise CheckpointError(f"{source}: not an LLM run config ({exc})") from exc
 
 
+def base_identity(pretrained: str) -> dict[str, Any]:
+    """What a run records of its base model: a registered model's name and checksums, or a local
+    checkpoint directory's path, config and file sizes."""
+    if pretrained in REGISTRY:
+        return registered_identity(pretrained, resolve(pretrained))
+    return checkpoint_identity(Path(pretrained))
+
+
 def build_encoder(spec: EncoderSpec, tokenizer: PromptTokenizer | None = None) -> SemanticEncoder:
     """The untrained encoder a spec describes."""
     if spec.pretrained is not None:
-        llm, tok = load_pretrained(spec.pretrained, parse_dtype(spec.dtype), spec.lora)
+        llm, tok = load_pretrained(resolve(spec.pretrained), parse_dtype(spec.dtype), spec.lora)
     else:
         tok = tokenizer or PromptTokenizer.load()
         llm = build_llm(spec.llm, tok)
@@ -139,7 +151,7 @@ def save_run(out_dir: Path, encoder: SemanticEncoder, heads: nn.Module, spec: En
             (tmp / TOKENIZER_FILE).write_text(encoder.tokenizer.json)
         model = spec.to_dict()
         if spec.pretrained is not None:
-            model["checkpoint"] = checkpoint_identity(Path(spec.pretrained))
+            model["checkpoint"] = base_identity(spec.pretrained)
         model["tokenizer_sha256"] = encoder.tokenizer.digest()
         record = {"format": RUN_FORMAT, "model": model, **extra,
                   "digest": _digest(tmp / WEIGHTS_FILE, model)}
@@ -191,6 +203,14 @@ def load_run(run_dir: Path | str, device: str = "cpu") -> LoadedRun:
     tokenizer = None
     if spec.pretrained is None:
         tokenizer = PromptTokenizer.load(run / TOKENIZER_FILE)
+    elif spec.pretrained in REGISTRY:
+        try:
+            now = base_identity(spec.pretrained)
+        except DataError as exc:
+            raise CheckpointError(f"{run}: its base model {spec.pretrained} is not available ({exc})") from exc
+        if now != model.get("checkpoint"):
+            raise CheckpointError(f"{run}: the base model {spec.pretrained} differs from the one it was trained on "
+                                  f"(now {now}, trained on {model.get('checkpoint')})")
     else:
         path = Path(spec.pretrained)
         if not (path / "config.json").is_file():

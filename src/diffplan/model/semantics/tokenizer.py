@@ -48,6 +48,24 @@ CORPUS_SEED = 0
 CORPUS_INSTRUCTIONS = 4000
 
 
+_NAVIGATION = "\x00navigation\x00"  # stands for the instruction while a prompt is framed
+
+
+@dataclass(frozen=True)
+class PromptFrame:
+    """A prompt's text around the scene tokens: ``prefix`` ends with ``<map>``, ``suffix`` starts
+    with ``</map>`` and holds the navigation instruction's place; ``bos`` / ``eos``: whether the
+    ids get the tokenizer's ``<bos>`` in front and ``<eos>`` at the end."""
+
+    prefix: str
+    suffix: str
+    bos: bool
+    eos: bool
+
+    def suffix_text(self, instruction: str) -> str:
+        return self.suffix.replace(_NAVIGATION, instruction)
+
+
 def asset_path() -> Path:
     return Path(str(resources.files("diffplan") / "assets" / "tokenizer.json"))
 
@@ -107,7 +125,8 @@ class PromptTokenizer:
     """Text -> ids for the LLM, with the ids of the special tokens it needs.
 
     ``backend`` is a ``tokenizers.Tokenizer`` (the project's) or a Hugging Face tokenizer; ``json``
-    is the serialised project tokenizer (None for a Hugging Face one).
+    is the serialised project tokenizer (None for a Hugging Face one). A tokenizer with a chat
+    template frames the prompt with it (``frame``).
     """
 
     backend: Any
@@ -118,6 +137,7 @@ class PromptTokenizer:
     map_close_id: int
     vocab_size: int
     json: str | None = None
+    chat_template: str | None = None  #: a Hugging Face tokenizer's chat template, if it has one
 
     @staticmethod
     def from_json(text: str, source: str = "tokenizer.json") -> PromptTokenizer:
@@ -156,9 +176,30 @@ class PromptTokenizer:
         if eos is None:
             raise DataError(source, "eos_token", None, "the checkpoint's tokenizer has no end-of-sequence token")
         pad = tok.pad_token_id if tok.pad_token_id is not None else eos
+        template = getattr(tok, "chat_template", None)
         return PromptTokenizer(backend=tok, pad_id=int(pad), bos_id=int(bos if bos is not None else eos),
                                eos_id=int(eos), map_open_id=int(ids[MAP_OPEN]), map_close_id=int(ids[MAP_CLOSE]),
-                               vocab_size=len(tok))
+                               vocab_size=len(tok), chat_template=template if isinstance(template, str) else None)
+
+    def frame(self, prompt: PromptConfig) -> PromptFrame:
+        """How a prompt becomes token ids around the scene span.
+
+        Without a chat template (the project's tokenizer): ``<bos>`` + the template text + ``<eos>``;
+        f_sem is the ``<eos>`` state. With one (an instruct model): the system prompt as the system
+        message, the rest of the template as the user message, then the template's generation
+        prompt (the assistant turn's header); f_sem is the state of its last token, where the model
+        would start its answer."""
+        if self.chat_template is None:
+            before, after = prompt.split(_NAVIGATION)
+            return PromptFrame(prefix=before, suffix=after, bos=True, eos=True)
+        text = str(self.backend.apply_chat_template(prompt.chat_messages(_NAVIGATION), tokenize=False,
+                                                    add_generation_prompt=True))
+        span = MAP_OPEN + MAP_CLOSE
+        if text.count(span) != 1 or text.count(_NAVIGATION) != 1 or text.index(_NAVIGATION) < text.index(span):
+            raise DataError("chat_template", "template", self.chat_template[:80],
+                            "does not keep the prompt's scene span and navigation in order")
+        before, after = text.split(span)
+        return PromptFrame(prefix=before + MAP_OPEN, suffix=MAP_CLOSE + after, bos=False, eos=False)
 
     def encode(self, text: str) -> list[int]:
         """Token ids of ``text`` without bos/eos (special tokens in the text stay single tokens)."""
@@ -170,8 +211,12 @@ class PromptTokenizer:
         return str(self.backend.decode(ids, skip_special_tokens=False))
 
     def digest(self) -> str:
-        """sha256 of the serialised tokenizer (the name of a Hugging Face one)."""
-        return sha256_text(self.json if self.json is not None else str(getattr(self.backend, "name_or_path", "")))
+        """sha256 of the serialised tokenizer (and of a Hugging Face one's chat template)."""
+        if self.json is not None:
+            return sha256_text(self.json)
+        fast = getattr(self.backend, "backend_tokenizer", None)
+        text = fast.to_str() if fast is not None else str(getattr(self.backend, "name_or_path", ""))
+        return sha256_text(text + "\0" + (self.chat_template or ""))
 
 
 def main(argv: list[str] | None = None) -> int:
