@@ -23,7 +23,6 @@ says so in ``split.notes``.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -38,6 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from diffplan.checksum import sha256_file
 from diffplan.errors import NPY_READ_ERRORS, DataError
 from diffplan.features.batch import FeatureConfig, PlanningBatch, PlanningFeatures, collate
 from diffplan.features.builder import features_from_scenario
@@ -114,14 +114,6 @@ def split_recordings(recordings: Sequence[tuple[str, str]]) -> tuple[dict[tuple[
 
 # ------------------------------------------------------------------ checksums and options
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _fingerprint(recordings: Sequence[tuple[str, Path]]) -> list[dict[str, Any]]:
     """Path, size and sha256 of each recording's files: a changed input makes the cache stale; the
     same data provisioned anew at the same place (new modification times) does not."""
@@ -129,7 +121,7 @@ def _fingerprint(recordings: Sequence[tuple[str, Path]]) -> list[dict[str, Any]]
     for fmt, rec in recordings:
         files = sorted(p for p in rec.iterdir() if p.is_file()) if rec.is_dir() else [rec]
         out.append({"format": fmt, "path": str(rec.resolve()),
-                    "files": [[p.name, p.stat().st_size, _sha256(p)] for p in files]})
+                    "files": [[p.name, p.stat().st_size, sha256_file(p)] for p in files]})
     return out
 
 
@@ -167,7 +159,7 @@ def _read_manifest(root: Path) -> dict[str, Any]:
 def _verify(root: Path, data: dict[str, Any], split: str | None = None) -> None:
     """Every checksum (of the index and of the split's chunks, all chunks when split is None)."""
     index = root / INDEX
-    if not index.is_file() or _sha256(index) != data["index_sha256"]:
+    if not index.is_file() or sha256_file(index) != data["index_sha256"]:
         raise DataError(index, "index_sha256", data["index_sha256"], f"sample index missing or corrupted; {REBUILD}")
     for chunk in data["chunks"]:
         if split is not None and chunk["split"] != split:
@@ -175,7 +167,7 @@ def _verify(root: Path, data: dict[str, Any], split: str | None = None) -> None:
         path = root / chunk["file"]
         if not path.is_file():
             raise DataError(path, "chunk", chunk["file"], f"chunk missing; {REBUILD}")
-        if _sha256(path) != chunk["sha256"]:
+        if sha256_file(path) != chunk["sha256"]:
             raise DataError(path, "sha256", chunk["sha256"], f"chunk checksum mismatch (corrupted); {REBUILD}")
 
 
@@ -235,7 +227,7 @@ class _ChunkWriter:
         rel = f"{CHUNK_DIR}/{self.rec_index:04d}_{len(self.chunks):03d}.npz"
         arrays = {name: np.stack([getattr(f, name) for f in self.buffer]) for name in _FIELDS}
         np.savez_compressed(self.root / rel, allow_pickle=False, **arrays)
-        self.chunks.append({"file": rel, "num_samples": len(self.buffer), "sha256": _sha256(self.root / rel)})
+        self.chunks.append({"file": rel, "num_samples": len(self.buffer), "sha256": sha256_file(self.root / rel)})
         self.buffer = []
 
 
@@ -332,7 +324,7 @@ def _build_into(tmp: Path, options: dict[str, Any], aug: AugmentConfig, cfg: Fea
         "split": {"rule": SPLIT_RULE, "notes": notes,
                   "recordings": {sp: sorted(f"{a}:{b}" for (a, b), v in splits.items() if v == sp) for sp in SPLITS}},
         "augmentation_report": asdict(report), "options": options, "chunks": chunks, "skipped": skipped,
-        "index_sha256": _sha256(tmp / INDEX),
+        "index_sha256": sha256_file(tmp / INDEX),
     }
 
 

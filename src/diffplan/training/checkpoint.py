@@ -29,6 +29,7 @@ from lightning.pytorch.plugins.io import CheckpointIO
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
+from diffplan.checksum import sha256_file
 from diffplan.errors import CheckpointError, DataError
 from diffplan.model.config import PlannerModelConfig
 
@@ -105,14 +106,6 @@ def _decode_tree(obj: Any, tensors: dict[str, torch.Tensor], where: str) -> Any:
     return {k: _decode_tree(v, tensors, where) for k, v in obj.items()}
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _tensor_digest(tensors: dict[str, torch.Tensor]) -> str:
     """sha256 over names, dtypes, shapes and bytes of the tensors (order-independent)."""
     h = hashlib.sha256()
@@ -150,7 +143,7 @@ def save_checkpoint_dir(checkpoint: dict[str, Any], path: str | Path) -> Path:
     tmp.mkdir()
     try:
         save_file(enc.tensors, str(tmp / TENSOR_FILE))
-        state = {"format": FORMAT, "tensors_sha256": _sha256(tmp / TENSOR_FILE), "num_tensors": len(enc.tensors),
+        state = {"format": FORMAT, "tensors_sha256": sha256_file(tmp / TENSOR_FILE), "num_tensors": len(enc.tensors),
                  "checkpoint": tree}
         state["state_sha256"] = _state_digest(state)
         (tmp / STATE_FILE).write_text(json.dumps(state))
@@ -195,7 +188,7 @@ def load_checkpoint_dir(path: str | Path, device: str | torch.device = "cpu") ->
     """Read a checkpoint written by ``save_checkpoint_dir``; verifies the tensor file's sha256."""
     p = Path(path)
     state = read_checkpoint_state(p)
-    digest = _sha256(p / TENSOR_FILE)
+    digest = sha256_file(p / TENSOR_FILE)
     if digest != state.get("tensors_sha256"):
         raise CheckpointError(f"{p / TENSOR_FILE}: checksum mismatch, the checkpoint is corrupted or truncated "
                               "(delete it to resume from an earlier one)")

@@ -16,7 +16,6 @@ asking for ``diffplan llm cache``. ``SemanticDataset`` yields (features, F_sem) 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -32,6 +31,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 from torch.utils.data import Dataset
 
+from diffplan.checksum import sha256_file
 from diffplan.errors import DataError
 from diffplan.features.batch import PlanningBatch, PlanningFeatures, collate
 
@@ -44,14 +44,6 @@ FORMAT = "diffplan-semantic-cache/1"
 INSTRUCTIONS = "expert future (training-time rule)"
 REBUILD = "recompute it with `diffplan llm cache --data DATA_DIR --llm LLM_RUN`"
 SPLITS = ("train", "val")
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -99,7 +91,7 @@ def read_semantic(data_dir: Path | str, split: str, rows: int | None = None) -> 
     if info is None:
         raise DataError(where, f"splits.{split}", None, f"no features for this split; {REBUILD}")
     path = root / SEMANTIC_DIR / f"{split}.npy"
-    if not path.is_file() or _sha256(path) != info["sha256"]:
+    if not path.is_file() or sha256_file(path) != info["sha256"]:
         raise DataError(path, "sha256", info["sha256"], f"missing or corrupted; {REBUILD}")
     arr = np.load(path, allow_pickle=False)
     if arr.dtype != np.float32 or arr.shape != (info["rows"], data["feature_dim"]):
@@ -158,7 +150,7 @@ def build_semantic_cache(data_dir: Path | str, llm_run: Path | str, batch_size: 
                 calls += 1
             arr = np.concatenate(rows).astype(np.float32) if rows else np.zeros((0, encoder.feature_dim), np.float32)
             np.save(tmp / f"{split}.npy", arr, allow_pickle=False)
-            splits[split] = {"rows": len(arr), "sha256": _sha256(tmp / f"{split}.npy")}
+            splits[split] = {"rows": len(arr), "sha256": sha256_file(tmp / f"{split}.npy")}
             if log is not None:
                 log(f"{split}: {len(arr)} samples")
         manifest = {"format": FORMAT, "llm_digest": digest, "llm_run": str(Path(llm_run).resolve()),

@@ -23,7 +23,6 @@ Nothing is fetched from anywhere.
 
 from __future__ import annotations
 
-import hashlib
 import importlib.metadata
 import json
 import os
@@ -35,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from diffplan.checksum import sha256_file
 from diffplan.errors import DataError
 
 MANIFEST = "diffplan-conversion.json"
@@ -81,14 +81,6 @@ def cache_root() -> Path:
     if os.environ.get("XDG_CACHE_HOME"):
         return Path(os.environ["XDG_CACHE_HOME"]) / "diffplan"
     return Path.home() / ".cache" / "diffplan"
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 22), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def locate(entry: RegisteredLLM) -> Path:
