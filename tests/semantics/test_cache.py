@@ -23,6 +23,7 @@ from diffplan.features.batch import PlanningBatch, collate
 from diffplan.features.dataset import CachedDataset
 from diffplan.model.config import preset
 from diffplan.model.planner_model import GatedCrossAttention, PlannerModel
+from diffplan.model.semantics import cache as cache_module
 from diffplan.model.semantics.cache import (
     SemanticBatch,
     SemanticDataset,
@@ -64,12 +65,17 @@ def cached(sumo_cache: Path, llm_run: Path, tmp_path_factory: pytest.TempPathFac
 
 
 def test_the_llm_runs_once_per_sample_and_rows_follow_the_dataset(sumo_cache: Path, llm_run: Path, tmp_path: Path,
-                                                                 forwards: list[int]) -> None:
+                                                                 forwards: list[int],
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
     data = tmp_path / "ds"
     shutil.copytree(sumo_cache, data)
-    info = build_semantic_cache(data, llm_run, batch_size=8)
+    lines: list[str] = []
+    monkeypatch.setattr(cache_module, "PROGRESS_EVERY_S", 0.0)  # a progress line after every batch
+    info = build_semantic_cache(data, llm_run, batch_size=8, log=lines.append)
     sizes = {s: len(CachedDataset(data, s)) for s in ("train", "val")}
     assert info.rows == sizes and not info.reused
+    assert f"train: 8 of {sizes['train']} samples" in lines[0] and "ms per sample" in lines[0]
+    assert f"val: {sizes['val']} samples" == lines[-1]
     assert sum(forwards) == sizes["train"] + sizes["val"]  # every sample exactly once
     assert len(forwards) == info.llm_calls == sum(math.ceil(n / 8) for n in sizes.values())
     enc = load_run(llm_run).encoder

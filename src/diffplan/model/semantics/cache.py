@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import time
 import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,6 +43,7 @@ SEMANTIC_DIR = "semantic"
 MANIFEST = "manifest.json"
 FORMAT = "diffplan-semantic-cache/1"
 INSTRUCTIONS = "expert future (training-time rule)"
+PROGRESS_EVERY_S = 60.0  #: a progress line at most this often (a pretrained LLM takes minutes per split)
 REBUILD = "recompute it with `diffplan llm cache --data DATA_DIR --llm LLM_RUN`"
 SPLITS = ("train", "val")
 
@@ -145,9 +147,15 @@ def build_semantic_cache(data_dir: Path | str, llm_run: Path | str, batch_size: 
                 raise DataError(root, "options.features", str(ds.cfg), "the LLM run was trained on another feature "
                                 "config than this dataset's; train it on this dataset")
             rows: list[NDArray[np.float32]] = []
+            t0 = shown = time.perf_counter()
+            done = 0
             for batch in make_loader(ds, batch_size=batch_size, shuffle=False):
                 rows.append(encoder.features(batch.to(device), training_instructions(batch)).cpu().numpy())
                 calls += 1
+                done += batch.batch_size
+                if log is not None and time.perf_counter() - shown >= PROGRESS_EVERY_S:
+                    shown = time.perf_counter()
+                    log(f"{split}: {done:,} of {len(ds):,} samples, {(shown - t0) / done * 1e3:.0f} ms per sample")
             arr = np.concatenate(rows).astype(np.float32) if rows else np.zeros((0, encoder.feature_dim), np.float32)
             np.save(tmp / f"{split}.npy", arr, allow_pickle=False)
             splits[split] = {"rows": len(arr), "sha256": sha256_file(tmp / f"{split}.npy")}
