@@ -21,7 +21,7 @@ import pyarrow.feather as pf
 import pyarrow.parquet as pq
 import pytest
 import shapely
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from diffplan.cli import main
@@ -218,6 +218,8 @@ def test_fuzz_av2_forecasting_values(av2_root: Path, tmp_path: Path, column: str
 
 @FUZZ
 @given(which=st.sampled_from(["annotations.feather", "city_SE3_egovehicle.feather"]), mutation=_BYTE_MUTATION)
+# found in CI: a flipped byte in the schema makes a column name invalid UTF-8 (pyarrow decodes it lazily)
+@example(which="annotations.feather", mutation=("flip", [(0.999746165826945, 128)]))
 def test_fuzz_av2_sensor_bytes(av2_root: Path, tmp_path: Path, which: str, mutation: tuple[str, Any]) -> None:
     folder = tmp_path / "log"
     shutil.copytree(av2_root / "sensor_7fab2350", folder, dirs_exist_ok=True)

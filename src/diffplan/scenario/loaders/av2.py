@@ -78,13 +78,17 @@ def read_columns(path: Path, table: pa.Table, columns: Sequence[str],
     numpy dtype kind is not in ``kinds[name]`` (e.g. "iu" integers, "iuf" numbers), is a DataError."""
     if table.num_rows > MAX_ROWS:
         raise DataError(path, "rows", table.num_rows, f"more than the {MAX_ROWS} rows a recording may hold")
+    try:
+        names = list(table.column_names)
+    except UnicodeDecodeError as exc:  # a flipped byte in the schema: pyarrow decodes names lazily
+        raise DataError(path, "schema", None, f"a column name is not UTF-8, the file is corrupted ({exc})") from None
     # a corrupted file can hold offsets that make each string span the whole buffer (gigabytes once
     # converted): check every buffer against its offsets first (raises ArrowInvalid)
-    table.select([c for c in columns if c in table.column_names]).validate(full=True)
+    table.select([c for c in columns if c in names]).validate(full=True)
     out: dict[str, NDArray[np.generic]] = {}
     for name in columns:
-        if name not in table.column_names:
-            raise DataError(path, name, None, f"missing column (have {', '.join(table.column_names)})")
+        if name not in names:
+            raise DataError(path, name, None, f"missing column (have {', '.join(names)})")
         col = table.column(name)
         if col.null_count:
             raise DataError(path, name, None, f"{col.null_count} null values")
