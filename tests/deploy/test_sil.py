@@ -46,7 +46,7 @@ def every_pid(report_pids: dict[str, list[int]]) -> list[int]:
 def test_planner_killed_mid_run_is_restarted_and_the_world_drives_on(
         deploy_cfg: DeployConfig, road_archive: Path, tmp_path: Path) -> None:
     # a warm restart can take under the default 0.5 s: count any plan older than one planner period
-    # (0.2 s) plus a world step as stale, so that the outage shows however fast the restart is
+    # (0.2 s) plus a world step as stale, so that a slower outage shows in the report
     deploy_cfg = dataclasses.replace(deploy_cfg, stale_trajectory_s=0.25)
     run = SilRun(data=(str(road_archive),), scenario_ids=("road",), planner=PlannerSpec("idm"),
                  out_dir=tmp_path / "run", seconds=6.0, deploy=deploy_cfg, animation=False)
@@ -66,7 +66,11 @@ def test_planner_killed_mid_run_is_restarted_and_the_world_drives_on(
     assert report.launch.respawns["planner"] == 1 and len(report.launch.pids["planner"]) == 2
     assert ep.end == "completed" and abs(ep.sim_s - 6.0) < 1e-9, ep
     assert ep.planner_sessions == 2  # plans came from the first and from the restarted planner
-    assert ep.stale_steps > 0  # meanwhile the world tracked the last plan from the current time on
+    # meanwhile the world tracked the last plan from the current time on, never braking to a stop
+    # (the clock starts with the first plan, so any fallback step would be the outage's); the held
+    # plan counts as stale only when the restart outlasts 0.25 s, which a warm one under load need
+    # not (CI saw a restart with no stale step)
+    assert ep.fallback_steps == 0
     assert not ep.collided
     assert report.summary["planner_restarts"] == 1
     assert alive(every_pid(report.launch.pids)) == []
