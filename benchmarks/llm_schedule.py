@@ -46,7 +46,7 @@ from diffplan.features.builder import features_from_scenario
 from diffplan.model.config import preset
 from diffplan.model.planner_model import PlannerModel
 from diffplan.model.semantics.encoder import SemanticEncoder, reference_instructions, scene_config
-from diffplan.model.semantics.llm import PRESETS, LoRASettings, build_llm, count_parameters
+from diffplan.model.semantics.llm import PRESETS, build_llm, count_parameters
 from diffplan.model.semantics.scheduler import SCHEDULES, ScheduledSemantics
 from diffplan.model.semantics.tokenizer import PromptTokenizer
 from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
@@ -93,14 +93,14 @@ def smollm2_encoder(features: FeatureConfig) -> tuple[SemanticEncoder, dict[str,
     behind the project's scene encoder, and what starting it took: the one-time conversion (when the
     cache already holds it, only its checksum check) and the load from the converted checkpoint
     (what a restarted LLM node pays)."""
-    from diffplan.model.semantics.llm import load_pretrained
-    from diffplan.model.semantics.pretrained import REGISTRY, ensure_converted
+    from diffplan.model.semantics.llm import default_lora, load_pretrained
+    from diffplan.model.semantics.pretrained import ensure_converted
 
     t0 = time.perf_counter()
     folder = ensure_converted("smollm2", log=print)
     t1 = time.perf_counter()
     torch.manual_seed(0)
-    llm, tok = load_pretrained(folder, torch.float32, LoRASettings(targets=REGISTRY["smollm2"].lora_targets))
+    llm, tok = load_pretrained(folder, torch.float32, default_lora("smollm2"))
     enc = SemanticEncoder(llm, tok, scene_config(features)).freeze()
     return enc, {"cache_s": round(t1 - t0, 2), "load_s": round(time.perf_counter() - t1, 2)}
 

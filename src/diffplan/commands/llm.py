@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from diffplan.errors import DiffplanError
-from diffplan.model.semantics.llm import LORA_TARGETS, LoRASettings
+from diffplan.model.semantics.llm import LORA_TARGETS, LoRASettings, default_lora
 from diffplan.model.semantics.pretrained import REGISTRY
 
 
@@ -39,8 +39,7 @@ def lora_settings(args: argparse.Namespace) -> LoRASettings | None:
         return None
     if args.llm is None:
         raise DiffplanError("--lora-*: LoRA needs a pretrained base (--llm); a preset trains all its weights")
-    entry = REGISTRY.get(args.llm)
-    base = LoRASettings(targets=entry.lora_targets) if entry is not None else LoRASettings()
+    base = default_lora(args.llm)
     if "targets" in given:
         targets = tuple(t.strip() for t in str(given["targets"]).split(",") if t.strip())
         unknown = sorted(set(targets) - set(LORA_TARGETS))

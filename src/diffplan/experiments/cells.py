@@ -90,6 +90,9 @@ def _smollm2_absent() -> str:
     return "" if available(entry) else f"needs the {entry.distribution} package: {entry.install_hint}"
 
 
+_SMOLLM2_ABSENT = _smollm2_absent()  # looked up once: six rows share it
+
+
 @dataclass(frozen=True)
 class Cell:
     table: str
@@ -195,7 +198,7 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
         Row("M3*", "M2 + AsyncLLM w/o adaptive gate", _p(r=76.45)),
         Row("M3", "M2 + AsyncLLM (Ours)", _p(r=78.29)),
         # ours, not in the paper: the paper's pretrained LLaMA + LoRA in place of the randomly initialised `small`
-        Row("M3" + SMOLLM2, "M3 with pretrained SmolLM2-135M-Instruct + LoRA as the LLM", absent=_smollm2_absent()),
+        Row("M3" + SMOLLM2, "M3 with pretrained SmolLM2-135M-Instruct + LoRA as the LLM", absent=_SMOLLM2_ABSENT),
     ), label_header="Model"),
     TableDef("residuals", "Ablation: residual categories of the differentiable optimizer (CLS-R)", R, "metrics", (
         Row("R0", "None, full residual set", _p(r=75.19)),
@@ -209,7 +212,7 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
         Row("fixed-9", "Fixed medium frequency LLM, 9 frames", _p(r=76.74, ms=155)),
         Row("fixed-29", "Fixed low frequency LLM, 29 frames", _p(r=75.33, ms=126)),
         Row("adaptive", "Complexity-aware AsyncLLM, adaptive", _p(r=78.29, ms=172)),
-        *(Row(v + SMOLLM2, f"{label}, pretrained SmolLM2-135M-Instruct + LoRA", absent=_smollm2_absent())
+        *(Row(v + SMOLLM2, f"{label}, pretrained SmolLM2-135M-Instruct + LoRA", absent=_SMOLLM2_ABSENT)
           for v, label in (("every-step", "Synchronous LLM"), ("fixed-3", "Fixed LLM, 3 frames"),
                            ("fixed-9", "Fixed LLM, 9 frames"), ("fixed-29", "Fixed LLM, 29 frames"),
                            ("adaptive", "Complexity-aware AsyncLLM"))),

@@ -37,7 +37,14 @@ from torch import Tensor, nn
 from diffplan.errors import DataError
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.semantics.encoder import FEATURE_DIM, SemanticEncoder, scene_config, training_instructions
-from diffplan.model.semantics.llm import LLMConfig, LoRASettings, config_of, count_parameters, llm_preset
+from diffplan.model.semantics.llm import (
+    LLMConfig,
+    LoRASettings,
+    config_of,
+    count_parameters,
+    default_lora,
+    llm_preset,
+)
 from diffplan.model.semantics.pretrained import REGISTRY, resolve
 from diffplan.model.semantics.run import EncoderSpec, build_encoder, save_run
 
@@ -258,7 +265,7 @@ def train_alignment(data_dir: Path | str, out_dir: Path | str, preset: str = "sm
         raise DataError(data_dir, "split", "train", "no training samples")
     entry = REGISTRY.get(pretrained) if pretrained is not None else None
     if lora is None:
-        lora = LoRASettings(targets=entry.lora_targets) if entry is not None else LoRASettings()
+        lora = default_lora(pretrained)
     spec = EncoderSpec(llm=llm_config or llm_preset(preset), scene=scene_config(train_set.cfg),
                        preset=preset if pretrained is None else "pretrained", pretrained=pretrained,
                        dtype=dtype or (entry.dtype if entry is not None else "float16"), lora=lora)

@@ -130,6 +130,14 @@ class LoRASettings:
     targets: tuple[str, ...] = LORA_TARGETS
 
 
+def default_lora(pretrained: str | None) -> LoRASettings:
+    """LoRA for a pretrained base: a registered model's own targets, else AsyncDriver's seven."""
+    from diffplan.model.semantics.pretrained import REGISTRY
+
+    entry = REGISTRY.get(pretrained) if pretrained is not None else None
+    return LoRASettings(targets=entry.lora_targets) if entry is not None else LoRASettings()
+
+
 _DTYPES = {"float16": torch.float16, "bfloat16": torch.bfloat16, "float32": torch.float32}
 
 
