@@ -690,3 +690,27 @@ def test_start_samples_are_standing_subjects_that_drive_off_and_repeat_per_epoch
     assert dm.num_start_samples == int(starts.sum()) and len(loader.sampler) == len(sampler)  # type: ignore[arg-type]
     with pytest.raises(DataError, match="start_repeats"):
         TrainConfig(start_repeats=0)
+
+
+class _StartWeights(Callback):
+    """The model's weights when training starts (after any ``init_from``)."""
+
+    def on_train_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        self.state = {k: v.detach().clone() for k, v in pl_module.model.state_dict().items()}
+
+
+def test_init_from_starts_m2_from_a_trained_m1_and_refuses_another_network(cache: Path, tmp_path: Path) -> None:
+    overrides = {**SMALL, "epochs": 1, "max_steps": 2, "warmup_epochs": 0.0}
+    train("tiny", cache, tmp_path / "m1", overrides, progress=False)
+    m1, _ = load_weights(tmp_path / "m1")
+    start = _StartWeights()
+    train("tiny", cache, tmp_path / "m2", {**overrides, "max_steps": 1, "refine": True,
+                                           "init_from": str(tmp_path / "m1")}, progress=False, callbacks=[start])
+    fresh = [k for k in start.state if k not in m1]
+    assert fresh and all(k.startswith("refinement.") for k in fresh)  # only M2's weight network is new
+    for k, v in m1.items():
+        assert torch.equal(start.state[k], v), k
+    assert json.loads((tmp_path / "m2" / "config.json").read_text())["train"]["init_from"] == str(tmp_path / "m1")
+    with pytest.raises(CheckpointError, match="not the same network.*of another shape"):
+        train("tiny", cache, tmp_path / "wide", {**overrides, "dim": 48, "init_from": str(tmp_path / "m1")},
+              progress=False)

@@ -59,6 +59,10 @@ class TrainConfig:
     loss_velocity_form: str = "absolute"  # its form: absolute (m/s) or relative (÷ the expert's speed)
     select_scenarios: int = 0  # closed-loop model selection on this many validation scenarios (0: off)
     select_every: int = 1  # epochs between closed-loop validations (and after the last epoch)
+    # start from these weights (a RUN directory, .safetensors or *.ckpt; "" = random init): e.g. M2
+    # fine-tuned through the refinement from a trained M1. Same network; only the refinement's
+    # weight network (absent in M1) may be missing from it and starts as a fresh one does.
+    init_from: str = ""
 
     def __post_init__(self) -> None:
         checks = {"lr": self.lr > 0, "epochs": self.epochs >= 1, "batch_size": self.batch_size >= 1,

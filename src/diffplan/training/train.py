@@ -27,11 +27,12 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
+import torch
 from lightning.fabric.utilities.rank_zero import rank_zero_only
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, Logger
 
-from diffplan.errors import DataError, DiffplanError
+from diffplan.errors import CheckpointError, DataError, DiffplanError
 from diffplan.model.config import PlannerModelConfig
 from diffplan.model.config import preset as model_preset
 from diffplan.training.checkpoint import (
@@ -39,6 +40,7 @@ from diffplan.training.checkpoint import (
     WEIGHTS_FILE,
     SafetensorsCheckpointIO,
     latest_checkpoint,
+    load_weights,
     remove_stale_temporaries,
     save_weights,
 )
@@ -164,6 +166,27 @@ def _selection(cfg: TrainConfig, data_dir: Path | None, run: Path) -> ClosedLoop
     return ClosedLoopSelection(scenarios, run, cfg.select_every, log=log)
 
 
+#: the only weights a model may lack in the run it starts from (``init_from``): M2's cost-weight network
+INIT_OPTIONAL_PREFIXES = ("refinement.",)
+
+
+def init_weights(model: torch.nn.Module, source: str | Path) -> None:
+    """Load the weights of ``source`` (``load_weights``) into ``model``: every tensor of the model
+    except ``INIT_OPTIONAL_PREFIXES`` must be there with its shape, and nothing else may be."""
+    state, _ = load_weights(source)
+    own = model.state_dict()
+    unknown = sorted(set(state) - set(own))
+    missing = sorted(k for k in set(own) - set(state) if not k.startswith(INIT_OPTIONAL_PREFIXES))
+    shapes = sorted(k for k in set(state) & set(own) if state[k].shape != own[k].shape)
+    if unknown or missing or shapes:
+        first = (unknown or missing or shapes)[0]
+        what = "unknown to this model" if unknown else "missing there" if missing else "of another shape"
+        raise CheckpointError(f"init_from={source}: not the same network ({len(unknown)} tensors unknown to this "
+                              f"model, {len(missing)} missing, {len(shapes)} of another shape; e.g. {first!r} "
+                              f"{what})")
+    model.load_state_dict(state, strict=False)
+
+
 def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str, Any] | None = None,
           resume: bool = False, devices: int = 1, accelerator: str = "auto", progress: bool = True,
           datamodule: L.LightningDataModule | None = None, callbacks: list[Callback] | None = None) -> TrainResult:
@@ -196,6 +219,8 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
                                           start_repeats=train_cfg.start_repeats)
     module = PlannerModule(model_cfg.to_dict(), train_cfg.to_dict())
     ckpt = latest_checkpoint(run / "checkpoints") if resume else None
+    if train_cfg.init_from and ckpt is None:  # a resumed run has these weights, trained on, in its checkpoint
+        init_weights(module.model, train_cfg.init_from)
     with warnings.catch_warnings():
         # on one device the data module resumes mid-epoch itself (``PlanningDataModule._resumed_batches``)
         own = devices == 1 and isinstance(dm, PlanningDataModule)
