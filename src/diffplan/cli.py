@@ -170,6 +170,10 @@ def _sil_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--schedule", default=None,
                    help="the LLM node's schedule (default: adaptive, the complexity-aware one)")
     p.add_argument("--format", dest="fmt")
+    p.add_argument("--record", type=Path, default=None, metavar="RUN.mcap",
+                   help="record every episode as MCAP with Foxglove's schemas, one file per episode: run.mcap -> "
+                        "run-000.mcap, run-001.mcap, ... (episode index, each from t = 0): map, ego, agents, lights, "
+                        "the planner's plans and the LLM node's feature updates and complexity")
     p.add_argument("-o", "--output", type=Path, default=None, help="output folder (default: ./sil-<time>)")
     p.set_defaults(func="diffplan.commands.sil:sil_cmd")
 

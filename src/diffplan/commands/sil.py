@@ -29,7 +29,7 @@ def sil_cmd(args: argparse.Namespace) -> int:
     run = SilRun(data=tuple(str(Path(p).resolve()) for p in args.data), scenario_ids=tuple(args.scenario),
                  planner=PlannerSpec(args.planner, args.checkpoint, parse_options(args.option or [])), out_dir=out,
                  fmt=args.fmt, seconds=args.seconds, deploy=deploy, respawn_planner=not args.no_respawn,
-                 animate=args.animate,
+                 animate=args.animate, record=args.record,
                  llm=LlmSpec(str(Path(args.llm).resolve()), args.schedule or "adaptive", respawn=not args.no_respawn)
                  if args.llm else None)
     console = wide_console()
@@ -38,6 +38,8 @@ def sil_cmd(args: argparse.Namespace) -> int:
                   f"topics rt/{deploy.namespace + '/' if deploy.namespace else ''}diffplan/..., output {out}")
     report = run_sil(replace(run, out_dir=Path(out)), console=console)
     console.print(f"summary: {out / 'summary.json'}  report: {out / 'report.txt'}  logs: {out / 'logs'}")
+    for path in report.recordings:
+        console.print(f"recording: {path} (open it in Foxglove)")
     if report.launch.failure:
         console.print(f"[red]launch failed: {report.launch.failure}[/red]")
         return 1

@@ -32,6 +32,10 @@ writer session with a later (episode, iteration) than any before the kill arrive
 node accepted features after the kill (its ``feature_updates`` exceed the features published before
 it), and (d) the planner kept its rate during the outage: trajectories from the kill to the first
 new feature at >= 80 % of the configured ``planner_hz`` (4 Hz at 5 Hz). Without the fault it is None.
+
+Recording (``SilRun.record``): every episode as one MCAP file with Foxglove's schemas, written after
+the run from the saved rollout and what a DDS tap heard (``diffplan.deploy.record``); the files are
+listed in ``summary.json`` (``recordings``) and the report.
 """
 
 from __future__ import annotations
@@ -47,7 +51,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from rich.console import Console
@@ -61,6 +65,9 @@ from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.report import SHORT
 from diffplan.scenario.datatypes import DT
 from diffplan.sim.datatypes import SimulationLog
+
+if TYPE_CHECKING:
+    from diffplan.deploy.record import RecordTap
 
 SUCCESS_PROGRESS = 0.8
 STUCK_SPEED = 0.5  #: m/s
@@ -103,6 +110,7 @@ class SilRun:
     animation: bool = True  #: write the rollout animation
     llm: LlmSpec | None = None  #: run the LLM node too
     kill_llm_after: int | None = None  #: fault: SIGKILL the LLM node after this many features
+    record: Path | None = None  #: record each episode as MCAP: run.mcap -> run-000.mcap, run-001.mcap, ...
 
     def refs(self) -> list[ScenarioRef]:
         return [ScenarioRef(s, self.data, self.fmt) for s in self.scenario_ids]
@@ -142,6 +150,7 @@ class SilReport:
     summary: dict[str, Any]
     launch: LaunchResult
     out_dir: Path
+    recordings: tuple[Path, ...] = ()  #: the MCAP file of each episode (with ``SilRun.record``)
 
 
 def planner_options(run: SilRun) -> tuple[tuple[str, str], ...]:
@@ -270,6 +279,12 @@ def run_sil(run: SilRun, library: ScenarioLibrary | None = None,
         run.llm.validate()
     elif run.kill_llm_after is not None:
         raise DataError("<sil run>", "kill_llm_after", run.kill_llm_after, "the LLM-kill fault needs an LLM node")
+    tap = None
+    if run.record is not None:
+        from diffplan.deploy.record import RecordTap, check_record_path
+
+        check_record_path(run.record)
+        tap = RecordTap(run.deploy)
     run.out_dir.mkdir(parents=True, exist_ok=True)
     config_path = run.out_dir / "deploy.json"
     config_path.write_text(run.deploy.to_json())
@@ -279,6 +294,8 @@ def run_sil(run: SilRun, library: ScenarioLibrary | None = None,
         try:
             if fault is not None:
                 fault.start(launcher)
+            if tap is not None:
+                tap.start()
             for spec in node_specs(run, config_path):
                 launcher.start(spec)
             if on_launch is not None:
@@ -287,6 +304,8 @@ def run_sil(run: SilRun, library: ScenarioLibrary | None = None,
         finally:
             if fault is not None:
                 fault.stop()
+            if tap is not None:
+                tap.stop()
     raw = _read_json(run.out_dir / "world" / "world_results.json", [])
     planner_stats = [_read_json(p, {}) for p in sorted((run.out_dir / "planner").glob("stats-*.json"))]
     llm_stats = [_read_json(p, {}) for p in sorted((run.out_dir / "llm").glob("stats-*.json"))]
@@ -296,14 +315,30 @@ def run_sil(run: SilRun, library: ScenarioLibrary | None = None,
         episodes.append(judge(sim_log, rec))
         logs.append(sim_log)
     summary = summarize(episodes, planner_stats, launch, run, llm_stats)
+    recordings = _record(run, tap, raw, logs, llm_stats)
+    summary["recordings"] = [str(p) for p in recordings]
+    if tap is not None and tap.error:
+        summary["recording_error"] = tap.error
     if fault is not None:
         summary["llm_fault"] = fault.result(planner_stats, launch.respawns.get("llm", 0), run.deploy.planner_hz)
         summary["llm_kill_recovered"] = summary["llm_fault"]["recovered"]
     write_json(run.out_dir / "summary.json", summary)
-    report = SilReport(tuple(episodes), summary, launch, run.out_dir)
+    report = SilReport(tuple(episodes), summary, launch, run.out_dir, tuple(recordings))
     animated = _animate(run, episodes, logs)
     write_report(report, console, animated)
     return report
+
+
+def _record(run: SilRun, tap: RecordTap | None, raw: Sequence[dict[str, Any]], logs: Sequence[SimulationLog],
+            llm_stats: Sequence[dict[str, Any]]) -> list[Path]:
+    if run.record is None or tap is None:
+        return []
+    from diffplan.deploy.record import episode_path, llm_times, record_episode
+
+    llm_ms = llm_times(llm_stats)
+    meta = {"planner": run.planner.name, "source": "diffplan sil"}
+    return [record_episode(episode_path(run.record, int(rec["episode"])), int(rec["episode"]), sim_log, tap, llm_ms,
+                           {**meta, "end": str(rec["end"])}) for rec, sim_log in zip(raw, logs)]
 
 
 def _read_json(path: Path, default: Any) -> Any:
@@ -492,6 +527,8 @@ def write_report(report: SilReport, console: Console | None = None, animation: P
         totals.add_row("launch_failure", s["launch_failure"])
     if animation is not None:
         totals.add_row("animation", str(animation))
+    for path in report.recordings:
+        totals.add_row("recording", str(path))
     for c in filter(None, (rec, console)):
         c.print(table)
         c.print(totals)
