@@ -14,8 +14,8 @@ from diffplan.errors import CheckpointError, DiffplanError
 from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.features.batch import PlanningBatch
 from diffplan.model.config import PlannerModelConfig, preset
-from diffplan.model.planner_model import PlannerModel, PlannerOutput
-from diffplan.planning.learned import LearnedPlanner, motion_headings, subject_to_world
+from diffplan.model.planner_model import INVALID_SCORE, PlannerModel, PlannerOutput
+from diffplan.planning.learned import RECORDED_CANDIDATES, LearnedPlanner, motion_headings, subject_to_world
 from diffplan.sim.datatypes import VehicleParameters
 from diffplan.sim.simulator import SimConfig, run_scenario
 from diffplan.training.checkpoint import save_weights
@@ -186,6 +186,34 @@ def test_the_refinements_speed_form_can_be_chosen_at_inference(run_dir: Path) ->
     assert route.cfg.refine_speed_form == "route"
     for name, value in default.model.state_dict().items():  # the same weights
         assert torch.equal(value, route.model.state_dict()[name])
+
+
+def test_the_refinements_heading_hold_can_be_chosen_at_inference(run_dir: Path) -> None:
+    held = LearnedPlanner.from_checkpoint(str(run_dir), refine="true", refine_hold_heading_below="1")
+    assert held.cfg.refine_hold_heading_below == 1.0
+    assert held.refinement is not None and held.refinement.refiner.residual_config.hold_heading_below == 1.0
+    with pytest.raises(DiffplanError, match="refine_hold_heading_below"):
+        LearnedPlanner.from_checkpoint(str(run_dir), refine="true", refine_hold_heading_below="-1")
+
+
+def test_every_step_carries_the_models_top_candidates_in_the_world_frame(run_dir: Path) -> None:
+    """Recorded candidates: the top queries by score, then the reference-free plan, as world poses."""
+    planner = LearnedPlanner.from_checkpoint(str(run_dir))
+    run = run_scenario(road_scenario([(0.0, 0.0, 0.0, 8.0)], steps=60), planner, SimConfig())
+    assert run.failure == "" and len(run.plans) == run.log.num_steps - 1
+    out = planner.last_output
+    last = run.plans[-1].candidates
+    valid = int((out.scores[0] > INVALID_SCORE).sum())  # queries on real reference lines
+    assert last is not None and last.shape == (min(valid, RECORDED_CANDIDATES) + 1, 80, 3)
+    e = run.log.ego.select(slice(-2, -1))  # the state the last plan was made from
+    centre = e.center(run.log.vehicle)[0]
+    origin = np.array([centre[0], centre[1], float(e.heading[0])])
+    ref_free, _ = subject_to_world(out.ref_free[0].numpy(), origin, run.log.vehicle)
+    np.testing.assert_allclose(last[-1], ref_free, atol=1e-9)
+    scores = out.scores[0].reshape(-1).numpy()
+    best, _ = subject_to_world(out.trajectories[0].reshape(-1, 80, 4)[int(np.argmax(scores))].numpy(), origin,
+                               run.log.vehicle)
+    np.testing.assert_allclose(last[0], best, atol=1e-9)
 
 
 @pytest.mark.parametrize("device", ["bogus", "cuda:7", "meta", "cuda:x"])

@@ -224,7 +224,8 @@ def test_post_option(run_dir: Path) -> None:
     with pytest.raises(DiffplanError, match=r"option post='bogus' must be one of none, pdm") as info:
         LearnedPlanner.from_checkpoint(str(run_dir), post="bogus")
     assert "\n" not in str(info.value)
-    with pytest.raises(DiffplanError, match=r"known: .*refine, refine_speed_form, post, heading\)"):
+    with pytest.raises(DiffplanError,
+                       match=r"known: .*refine, refine_speed_form, refine_hold_heading_below, post, heading\)"):
         LearnedPlanner.from_checkpoint(str(run_dir), colour="red")
     with pytest.raises(DiffplanError, match="post='pluto'"):
         LearnedPlanner(PlannerModel(CFG), post="pluto")

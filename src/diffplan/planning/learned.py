@@ -123,6 +123,10 @@ def _option(options: dict[str, Any], key: str, kind: type, default: Any) -> Any:
         raise DiffplanError(f"learned planner option {key}={value!r} is not a {kind.__name__}") from exc
 
 
+#: how many of the model's queries a step's trajectory carries as ``candidates`` (for recording)
+RECORDED_CANDIDATES = 6
+
+
 class LearnedPlanner(Planner):
     name = "learned"
 
@@ -187,10 +191,13 @@ class LearnedPlanner(Planner):
         post = _choice("post", _option(opts, "post", str, "none"), POST_CHOICES)
         heading = _option(opts, "heading", str, None)
         speed_form = _option(opts, "refine_speed_form", str, None)
+        hold = _option(opts, "refine_hold_heading_below", float, None)
         if opts:
-            raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} "
-                                "(known: device, threads, llm, schedule, refine, refine_speed_form, post, heading)")
+            raise DiffplanError(f"unknown learned planner options: {', '.join(sorted(opts))} (known: device, threads, "
+                                "llm, schedule, refine, refine_speed_form, refine_hold_heading_below, post, heading)")
         weights, cfg = load_weights(Path(path))
+        if hold is not None:  # the low-speed heading hold (m/s) of the refinement; no weight depends on it
+            cfg = cfg.with_overrides({"refine_hold_heading_below": hold}, "--option")
         if speed_form is not None:  # no weight depends on the residual's form
             if speed_form not in SPEED_FORMS:
                 raise DiffplanError(f"learned planner option refine_speed_form={speed_form!r}: "
@@ -270,12 +277,26 @@ class LearnedPlanner(Planner):
         if self.refinement is not None:
             plan = refined = self._refine(batch, out)
             self.refine_ms.append((time.perf_counter() - t3) * 1e3)
+        candidates = self._candidates(out, origin)
         if self._post_pdm is not None:
             chosen = self._post_process(inp, out, refined, origin)
             if chosen is not None:
-                return chosen
+                return replace(chosen, candidates=candidates)
         poses, speeds = subject_to_world(self._headed(plan[0].cpu().numpy()), origin, self._init.vehicle)
-        return Trajectory(poses=poses, speeds=speeds)
+        return Trajectory(poses=poses, speeds=speeds, candidates=candidates)
+
+    def _candidates(self, out: PlannerOutput, origin: NDArray[np.float64]) -> NDArray[np.float64]:
+        """World rear-axle poses (C, T, 3) of the RECORDED_CANDIDATES highest-score queries and the
+        reference-free trajectory: what a step's ``Trajectory.candidates`` shows of the model."""
+        from diffplan.planning.post_pdm import top_candidates
+
+        assert self._init is not None
+        t = out.ref_free.shape[1]
+        logits = out.scores[0].reshape(-1).detach().cpu().double().numpy()
+        index, _ = top_candidates(logits, RECORDED_CANDIDATES, 0.0)
+        queries = out.trajectories[0].reshape(-1, t, 4)[torch.as_tensor(index[:-1], device=out.ref_free.device)]
+        plans = torch.cat([queries, out.ref_free[0:1]]).detach().cpu().double().numpy()
+        return subject_to_world(plans, origin, self._init.vehicle)[0]
 
     def _headed(self, plans: NDArray[np.floating]) -> NDArray[np.floating]:
         """Subject-frame plans (..., T, 4) with the headings the ``heading`` option asks for."""

@@ -61,6 +61,9 @@ class RunResult:
     log: SimulationLog
     planner_ms: NDArray[np.float64]
     failure: str = ""
+    #: the trajectory the planner returned at each executed step (plan and candidates, for
+    #: recording and drawing), len = log.num_steps - 1
+    plans: tuple[Trajectory, ...] = ()
 
 
 def ego_to_states(ego: list[BicycleState]) -> EgoStates:
@@ -215,6 +218,7 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
     states = [world.initial_state()]
     observations = [world.observe(states[0])]
     times: list[float] = []
+    plans: list[Trajectory] = []
     failure = ""
     for _ in range(world.steps):
         inp = history_input(world, states, observations)
@@ -228,12 +232,13 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
         times.append((time.perf_counter() - t0) * 1e3)
         if failure:
             break
+        plans.append(traj)
         states.append(world.step(states[-1], traj))
         observations.append(world.observe(states[-1]))
     log = SimulationLog(scenario=scenario, timestamps=np.arange(len(states), dtype=np.float64) * DT,
                         ego=ego_to_states([s.ego for s in states]), agents=concat_tracks(observations),
                         vehicle=world.cfg.vehicle, mode=cfg.mode, planner=planner.name)
-    return RunResult(log=log, planner_ms=np.asarray(times), failure=failure)
+    return RunResult(log=log, planner_ms=np.asarray(times), failure=failure, plans=tuple(plans))
 
 
 __all__ = ["AgentType", "RunResult", "SimConfig", "SimState", "SimWorld", "run_scenario"]

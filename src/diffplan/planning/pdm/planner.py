@@ -11,7 +11,7 @@ starts its reference at the ego pose.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import shapely
@@ -178,9 +178,12 @@ class PDMClosedPlanner(Planner):
         scores = score_proposals(rollouts, obs, self._smap, vehicle, cfg)
         brake = needs_emergency_brake(scores, float(np.hypot(ego.vx[-1], ego.vy[-1])), cfg)
         self.last_step = PDMStep(obs, proposals, rollouts, scores, scores.best, brake)
+        order = np.argsort(-scores.total, kind="stable")  # the proposals' simulated paths, best first
+        candidates = np.stack([rollouts.x[order], rollouts.y[order], rollouts.heading[order]], axis=-1)
         if brake:
-            return brake_trajectory(ego, vehicle, cfg)
-        return self._output(generator.extend(proposals, scores.best), rollouts, scores.best)
+            return replace(brake_trajectory(ego, vehicle, cfg), candidates=candidates)
+        return replace(self._output(generator.extend(proposals, scores.best), rollouts, scores.best),
+                       candidates=candidates)
 
     def _output(self, best: Proposals, rollouts: EgoRollouts, index: int) -> Trajectory:
         """The chosen proposal as a trajectory to 8 s: PDM's IDM progress along its path, shifted
