@@ -1,6 +1,6 @@
 # Two commands do all the set-up on a fresh machine:
 #   make demo   - install into .venv, then run the main job on the embedded SUMO default
-#   make test   - install into .venv, then run the test suite
+#   make test   - install into .venv (and Debian's headless Chromium), then run the test suite
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -29,10 +29,17 @@ $(STAMP): pyproject.toml constraints.txt
 
 venv: $(STAMP)
 
+# Debian's Chromium and its ChromeDriver, for the board's browser tests (tests/board)
+BROWSER := /usr/bin/chromedriver
+SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
+$(BROWSER):
+	$(SUDO) apt-get install -y --no-install-recommends chromium chromium-driver || \
+	  ($(SUDO) apt-get update && $(SUDO) apt-get install -y --no-install-recommends chromium chromium-driver)
+
 demo: venv
 	$(VENV)/bin/diffplan demo
 
-test: venv
+test: venv $(BROWSER)
 	$(PY) -m pytest -q
 
 lint: venv

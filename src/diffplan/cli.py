@@ -74,10 +74,21 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
                    help="at most N scenarios of each source (spread over scenario types)")
     p.add_argument("--animate", type=int, default=3, help="write rollout GIFs of the N worst scenarios")
     p.add_argument("--animate-ids", nargs="+", help="also animate these scenario ids")
+    p.add_argument("--no-rollouts", dest="rollouts", action="store_false",
+                   help="do not record the runs in OUT/rollouts/ (the board then shows no animation)")
+    p.add_argument("--board", action="store_true", help="also write the evaluation board into OUT/board/")
+    p.add_argument("--mcap", type=Path, default=None, metavar="DIR",
+                   help="also write every run as DIR/<scenario>.mcap (Foxglove's schemas)")
     p.add_argument("--format", dest="fmt")
     p.add_argument("--skip-bad", action="store_true", help="leave out recordings that do not load (listed)")
     p.add_argument("-o", "--output", type=Path, required=True)
     p.set_defaults(func="diffplan.commands.evaluate:evaluate_cmd")
+
+    p = sub.add_parser("board", help="a static HTML board over evaluation and experiment outputs")
+    p.add_argument("runs", nargs="+", type=Path, metavar="RUN_DIR",
+                   help="`diffplan evaluate -o` or `diffplan experiment -o` folders")
+    p.add_argument("-o", "--output", type=Path, required=True, help="the board's folder (open index.html)")
+    p.set_defaults(func="diffplan.commands.evaluate:board_cmd")
 
     p = sub.add_parser("compare", help="paired comparison of evaluation runs on the scenarios they share")
     p.add_argument("runs", nargs="+", metavar="RUN",

@@ -7,8 +7,10 @@ from collections import Counter
 from pathlib import Path
 
 from diffplan.errors import DiffplanError
+from diffplan.evaluation import rollout
 from diffplan.evaluation.planners import PlannerSpec, parse_options
 from diffplan.evaluation.report import print_tables, summary, wide_console, write_summary
+from diffplan.evaluation.rollout import Rollout
 from diffplan.evaluation.runner import evaluate, evaluate_scenario
 from diffplan.evaluation.scenarios import by_recording, load_scenarios, per_source, spread
 from diffplan.evaluation.split import hard_split, read_split, split_data, write_split
@@ -36,8 +38,10 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
         raise DiffplanError("no closed-loop scenarios to evaluate (check --data, --split and --types)")
     spec = PlannerSpec(args.planner, args.checkpoint, parse_options(args.option or []))
     cfg = SimConfig(mode=args.mode, controller=args.controller)
-    results = evaluate(scenarios, spec, cfg, workers=args.workers, ray_address=args.ray_address)
     out: Path = args.output
+    records = Recorder(out / "rollouts" if args.rollouts else None, args.mcap)
+    results = evaluate(scenarios, spec, cfg, workers=args.workers, ray_address=args.ray_address,
+                       on_rollout=records if records.active else None)
     data = summary(results, args.planner, args.mode, [str(p) for p in args.data])
     write_summary(out / "summary.json", data)
     lo, hi = data["score_ci95"]
@@ -59,6 +63,49 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
                             title=f"{sid} score {result.score:.2f}")
             console.print(f"animation: {p}")
     console.print(f"summary: {out / 'summary.json'}")
+    if records.rollouts is not None:
+        console.print(f"rollouts: {records.rollouts} ({records.count} runs)")
+    if records.mcap is not None:
+        console.print(f"MCAP: {records.mcap} ({records.count} files)")
+    if args.board:
+        from diffplan.board.build import build_board
+
+        board = build_board([out], out / "board")
+        console.print(f"board: {board.out / 'index.html'}")
+    return 0
+
+
+class Recorder:
+    """Writes each finished run's record (``evaluation.rollout``) into ``rollouts`` and, with
+    ``mcap``, as ``<mcap>/<scenario>.mcap`` for Foxglove, as the runs finish."""
+
+    def __init__(self, rollouts: Path | None, mcap: Path | None) -> None:
+        self.rollouts, self.mcap, self.count = rollouts, mcap, 0
+        if rollouts is not None and rollouts.is_dir():  # records of an earlier run here would mix in
+            for old in rollouts.glob("*.json.gz"):
+                old.unlink()
+
+    @property
+    def active(self) -> bool:
+        return self.rollouts is not None or self.mcap is not None
+
+    def __call__(self, record: Rollout) -> None:
+        name = rollout.safe_name(record.scenario_id)
+        if self.rollouts is not None:
+            rollout.write(record, self.rollouts / f"{name}.json.gz")
+        if self.mcap is not None:
+            from diffplan.viz.mcap_rollout import write_rollout_mcap
+
+            write_rollout_mcap(record, self.mcap / f"{name}.mcap")
+        self.count += 1
+
+
+def board_cmd(args: argparse.Namespace) -> int:
+    from diffplan.board.build import build_board
+
+    board = build_board(args.runs, args.output)
+    print(f"board of {board.runs} runs on {board.scenarios} scenarios ({board.rollouts} rollouts drawn): "
+          f"{board.out / 'index.html'}")
     return 0
 
 

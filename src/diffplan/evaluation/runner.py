@@ -18,7 +18,9 @@ from typing import Any, TypeVar
 import numpy as np
 from tqdm import tqdm
 
+from diffplan.evaluation import rollout
 from diffplan.evaluation.planners import PlannerSpec, build_planner
+from diffplan.evaluation.rollout import Rollout
 from diffplan.metrics import CLS_METRICS, ScenarioScore, score_log
 from diffplan.parallel import forkserver_context as _forkserver_context
 from diffplan.parallel import worker_init
@@ -85,13 +87,16 @@ def evaluate_planner(scenario: Scenario, planner: Planner, cfg: SimConfig) -> tu
     return result, run
 
 
-def _evaluate_only(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig) -> ScenarioResult:
+def _evaluate_recorded(scenario: Scenario, spec: PlannerSpec, cfg: SimConfig,
+                       record: bool = True) -> tuple[ScenarioResult, Rollout | None]:
+    """The result and, with ``record``, the run's record (None for a scenario that did not run)."""
     try:
-        return evaluate_scenario(scenario, spec, cfg)[0]
+        result, run = evaluate_scenario(scenario, spec, cfg)
     except DataValidationError as exc:
         meta = scenario.metadata
         return ScenarioResult(scenario.id, meta.scenario_type, meta.source, 0.0, dict.fromkeys(CLS_METRICS),
-                              f"scenario: invalid ({exc})", {"scenario": str(exc)})
+                              f"scenario: invalid ({exc})", {"scenario": str(exc)}), None
+    return result, (rollout.from_run(run, result) if record else None)
 
 
 #: one compute thread per worker process: the workers share the cores, and OpenBLAS threads that
@@ -153,17 +158,21 @@ def ray_cluster(address: str | None) -> Iterator[Any]:
 
 def evaluate(scenarios: Sequence[Scenario], spec: PlannerSpec, cfg: SimConfig, workers: int = 1,
              ray_address: str | None = None, progress: bool = True,
-             on_result: Callable[[ScenarioResult], None] | None = None) -> list[ScenarioResult]:
+             on_result: Callable[[ScenarioResult], None] | None = None,
+             on_rollout: Callable[[Rollout], None] | None = None) -> list[ScenarioResult]:
     """Results in the order of ``scenarios``."""
-    return evaluate_grid(scenarios, [(spec, cfg)], workers, ray_address, progress, on_result)[0]
+    return evaluate_grid(scenarios, [(spec, cfg)], workers, ray_address, progress, on_result, on_rollout)[0]
 
 
 def evaluate_grid(scenarios: Sequence[Scenario], runs: Sequence[tuple[PlannerSpec, SimConfig]], workers: int = 1,
                   ray_address: str | None = None, progress: bool = True,
-                  on_result: Callable[[ScenarioResult], None] | None = None) -> list[list[ScenarioResult]]:
+                  on_result: Callable[[ScenarioResult], None] | None = None,
+                  on_rollout: Callable[[Rollout], None] | None = None) -> list[list[ScenarioResult]]:
     """Every (planner, config) of ``runs`` on every scenario, as one pool of tasks when
     ``workers > 1`` or ``ray_address`` is given (``parallel_map``): per run, the results in the
-    order of ``scenarios``; ``on_result`` sees each one as it finishes."""
+    order of ``scenarios``; ``on_result`` sees each one as it finishes, and ``on_rollout``, when
+    given, the record of each run (``evaluation.rollout``; made in the worker, so recording costs
+    the pool nothing but the transfer)."""
     tasks = [(k, i) for k in range(len(runs)) for i in range(len(scenarios))]
     results: list[list[ScenarioResult | None]] = [[None] * len(scenarios) for _ in runs]
     desc = runs[0][0].name + f" {runs[0][1].mode}" if len(runs) == 1 else f"{len(runs)} planner runs"
@@ -173,11 +182,13 @@ def evaluate_grid(scenarios: Sequence[Scenario], runs: Sequence[tuple[PlannerSpe
             run_args: Sequence[tuple[Any, Any]] = [(ray.put(spec), ray.put(cfg)) for spec, cfg in runs]
         else:
             scns, run_args = scenarios, runs
-        jobs = [(scns[i], *run_args[k]) for k, i in tasks]
-        for t, res in parallel_map(_evaluate_only, jobs, workers, ray):
+        jobs = [(scns[i], *run_args[k], on_rollout is not None) for k, i in tasks]
+        for t, (res, record) in parallel_map(_evaluate_recorded, jobs, workers, ray):
             k, i = tasks[t]
             results[k][i] = res
             if on_result:
                 on_result(res)
+            if on_rollout and record is not None:
+                on_rollout(record)
             bar.update(1)
     return [[r for r in row if r is not None] for row in results]

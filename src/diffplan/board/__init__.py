@@ -1,0 +1,1 @@
+"""A static HTML board over evaluation and experiment outputs (``diffplan board``)."""

@@ -1,0 +1,179 @@
+"""Run records (``evaluation.rollout``): what a closed-loop run leaves for the board and for MCAP.
+
+Checked against the simulator's own log and the planner's trajectories (not against the record's
+own output), through a JSON round trip, against hostile files, and end to end through
+``diffplan evaluate`` on real TAF-BW scenarios with ``--mcap`` read back by the ``mcap`` reader.
+"""
+
+from __future__ import annotations
+
+import gzip
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from diffplan.cli import main
+from diffplan.errors import DataError
+from diffplan.evaluation import rollout
+from diffplan.evaluation.planners import PlannerSpec
+from diffplan.evaluation.rollout import MAX_CANDIDATES, PLAN_STRIDE, from_run
+from diffplan.evaluation.runner import evaluate, evaluate_scenario
+from diffplan.sim.simulator import SimConfig
+from tests.scenes import road_scenario
+from tests.viz.mcap_read import read_mcap
+
+
+@pytest.fixture(scope="module")
+def pdm_run() -> tuple:
+    scn = road_scenario([(0, 0, 0, 10.0), (40, 0, 0, 6.0), (30, 3.5, 0, 12.0)], steps=101)
+    scn = replace(scn, id="road/with lead", metadata=replace(scn.metadata, scenario_type="following_lane_with_lead"))
+    result, run = evaluate_scenario(scn, PlannerSpec("pdm-closed"), SimConfig())
+    return result, run, from_run(run, result)
+
+
+def test_the_record_is_the_runs_log_plans_and_candidates(pdm_run: tuple) -> None:
+    result, run, rec = pdm_run
+    log = run.log
+    assert rec.scenario_id == "road/with lead" and rec.planner == log.planner and rec.score == result.score
+    assert rec.num_steps == log.num_steps
+    np.testing.assert_allclose(rec.ego[:, :2], log.ego.center(log.vehicle))
+    np.testing.assert_allclose(rec.ego[:, 3], log.ego.speed)
+    assert rec.ego_size == (log.vehicle.length, log.vehicle.width)
+    # the two other vehicles, at every step they are observed, as the run saw them
+    assert sorted(rec.agent_ids) == sorted(str(i) for i in log.agents.ids)
+    row = list(log.agents.ids).index(rec.agent_ids[0])
+    ok = log.agents.valid[row]
+    np.testing.assert_allclose(rec.agents[0, ok, 0], log.agents.x[row, ok])
+    assert np.isnan(rec.agents[0, ~ok]).all()
+    # every executed step's plan: its box-centre path at every PLAN_STRIDE-th point
+    assert len(rec.plans) == len(run.plans) == log.num_steps - 1
+    d = log.vehicle.rear_axle_to_center
+    p = run.plans[10].poses[PLAN_STRIDE - 1:: PLAN_STRIDE]
+    np.testing.assert_allclose(rec.plans[10, : len(p)], np.column_stack([p[:, 0] + d * np.cos(p[:, 2]),
+                                                                          p[:, 1] + d * np.sin(p[:, 2])]))
+    # PDM-Closed's proposals, best first, at most MAX_CANDIDATES
+    c = run.plans[10].candidates
+    assert c is not None and rec.candidates.shape[1] == min(len(c), MAX_CANDIDATES)
+    first = c[0, PLAN_STRIDE - 1:: PLAN_STRIDE]
+    np.testing.assert_allclose(rec.candidates[10, 0, : len(first), 0], first[:, 0] + d * np.cos(first[:, 2]))
+
+
+def test_pdm_candidates_are_its_proposals_best_first() -> None:
+    from diffplan.evaluation.planners import build_planner
+    from diffplan.sim.simulator import run_scenario
+
+    scn = road_scenario([(0, 0, 0, 10.0), (40, 0, 0, 6.0)], steps=40)
+    planner = build_planner(PlannerSpec("pdm-closed"), scn)
+    run = run_scenario(scn, planner, SimConfig())
+    step = planner.last_step
+    order = np.argsort(-step.scores.total, kind="stable")
+    np.testing.assert_array_equal(run.plans[-1].candidates[:, :, 0], step.rollouts.x[order])
+
+
+def test_round_trip_keeps_everything_to_the_centimetre(pdm_run: tuple, tmp_path: Path) -> None:
+    _, _, rec = pdm_run
+    path = rollout.write(rec, tmp_path / f"{rollout.safe_name(rec.scenario_id)}.json.gz")
+    assert path.name == "road_with_lead.json.gz"
+    back = rollout.read(path)
+    for name in ("times", "ego", "expert", "agents", "plans", "candidates", "agent_size"):
+        a, b = getattr(rec, name), getattr(back, name)
+        assert a.shape == b.shape, name
+        np.testing.assert_allclose(b, a, atol=0.006, err_msg=name)  # rounded to 0.01 m (angles 0.001 rad)
+        assert (np.isnan(a) == np.isnan(b)).all(), name
+    assert back.agent_ids == rec.agent_ids and (back.agent_types == rec.agent_types).all()
+    assert (back.lights == rec.lights).all() and back.lights.shape == rec.lights.shape
+    assert len(back.map.centerlines) == len(rec.map.centerlines) > 0
+    assert (back.scenario_id, back.score, back.failure) == (rec.scenario_id, rec.score, rec.failure)
+
+
+def _doc(rec: rollout.Rollout) -> dict:
+    return rollout.as_dict(rec)
+
+
+def _write_doc(path: Path, doc: object) -> Path:
+    with gzip.open(path, "wt") as f:
+        json.dump(doc, f)
+    return path
+
+
+@pytest.mark.parametrize(("edit", "field"), [
+    (lambda d: d.update(format="diffplan.rollout/0"), "format"),
+    (lambda d: d.pop("ego"), "ego"),
+    (lambda d: d.update(ego=d["ego"][:-1]), "ego"),
+    (lambda d: d["ego"][3].__setitem__(0, None), "ego"),
+    (lambda d: d.update(times=list(reversed(d["times"]))), "times"),
+    (lambda d: d.update(agent_types=[99] * len(d["agent_types"])), "agent_types"),
+    (lambda d: d.update(agents="lots"), "agents"),
+    (lambda d: d.update(plans=d["plans"] * 3), "plans"),
+    (lambda d: d.update(candidates=[[]]), "candidates"),
+    (lambda d: d["map"].update(drivable=[[[0, 0], [1]]]), "map.drivable[0]"),
+    (lambda d: d.update(lights=[[7]] * len(d["times"])), "lights"),
+    (lambda d: d.update(score="high"), "score"),
+    (lambda d: d.update(scenario_id=["x"]), "scenario_id"),
+])
+def test_a_damaged_record_names_the_field(pdm_run: tuple, tmp_path: Path, edit, field: str) -> None:
+    doc = _doc(pdm_run[2])
+    edit(doc)
+    path = _write_doc(tmp_path / "bad.json.gz", doc)
+    with pytest.raises(DataError) as err:
+        rollout.read(path)
+    assert err.value.field == field and str(path) in str(err.value)
+
+
+def test_foreign_and_hostile_files_are_one_data_error(tmp_path: Path) -> None:
+    (tmp_path / "plain.json.gz").write_bytes(b"not gzip at all")
+    with pytest.raises(DataError, match="not a readable gzip"):
+        rollout.read(tmp_path / "plain.json.gz")
+    with pytest.raises(DataError, match="not JSON"):
+        rollout.read(_raw(tmp_path, b"\x80\x04cos\nsystem\n"))  # a pickle is not read as one
+    with pytest.raises(DataError, match="not JSON"):  # nested far beyond what JSON parsing allows
+        rollout.read(_raw(tmp_path, b"[" * 200_000 + b"]" * 200_000))
+    with pytest.raises(DataError, match="not a JSON object"):
+        rollout.read(_raw(tmp_path, b"[1, 2]"))
+    bomb = tmp_path / "bomb.json.gz"
+    with gzip.open(bomb, "wb") as f:  # 70 MB of spaces, 70 kB on disk
+        for _ in range(70):
+            f.write(b" " * (1 << 20))
+    with pytest.raises(DataError, match="more than"):
+        rollout.read(bomb)
+
+
+def _raw(tmp_path: Path, data: bytes) -> Path:
+    path = tmp_path / "raw.json.gz"
+    with gzip.open(path, "wb") as f:
+        f.write(data)
+    return path
+
+
+def test_evaluate_records_every_run_and_writes_mcap_and_the_board(data_root: Path, tmp_path: Path) -> None:
+    out, mcap = tmp_path / "eval", tmp_path / "mcap"
+    assert main(["evaluate", "--data", str(data_root / "tafbw"), "--max-scenarios", "2", "--planner", "idm",
+                 "--animate", "0", "--mcap", str(mcap), "--board", "-o", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    for row in summary["per_scenario"]:
+        rec = rollout.read(out / "rollouts" / f"{rollout.safe_name(row['id'])}.json.gz")
+        assert (rec.scenario_id, rec.score, rec.planner, rec.mode) == (row["id"], row["score"], "idm", "nonreactive")
+        assert rec.num_steps == row["steps"] + 1 and len(rec.plans) == row["steps"]
+        f = read_mcap(mcap / f"{rollout.safe_name(row['id'])}.mcap")
+        assert f.metadata["diffplan"]["scenario_id"] == row["id"]
+        poses = f.topics["/ego/pose"]
+        assert len(poses) == f.message_counts["/ego/pose"] == rec.num_steps
+        assert [m.log_time for m in poses] == [round(t * 1e9) for t in rec.times]
+        assert poses[0].schema == "foxglove.PoseInFrame"
+        assert poses[-1].message.pose.position.x == pytest.approx(rec.ego[-1, 0], abs=1e-3)  # the file: mm
+        assert len(f.topics["/planner/plan"]) == rec.num_steps - 1
+        assert len(f.topics["/agents"]) == rec.num_steps and f.topics["/agents"][0].schema == "foxglove.SceneUpdate"
+        assert len(f.topics["/map"]) == 1
+    assert (out / "board" / "index.html").is_file()
+    assert len(list((out / "board" / "scenarios").glob("*.html"))) == len(summary["per_scenario"])
+
+
+def test_no_rollouts_when_asked_and_the_evaluation_is_the_same(tmp_path: Path) -> None:
+    scenarios = [road_scenario([(0, 0, 0, 10.0)], steps=40)]
+    seen: list[rollout.Rollout] = []
+    with_records = evaluate(scenarios, PlannerSpec("idm"), SimConfig(), progress=False, on_rollout=seen.append)
+    plain = evaluate(scenarios, PlannerSpec("idm"), SimConfig(), progress=False)
+    assert [r.score for r in with_records] == [r.score for r in plain] and len(seen) == 1
