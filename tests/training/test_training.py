@@ -711,6 +711,6 @@ def test_init_from_starts_m2_from_a_trained_m1_and_refuses_another_network(cache
     for k, v in m1.items():
         assert torch.equal(start.state[k], v), k
     assert json.loads((tmp_path / "m2" / "config.json").read_text())["train"]["init_from"] == str(tmp_path / "m1")
-    with pytest.raises(CheckpointError, match="not the same network.*of another shape"):
+    with pytest.raises(CheckpointError, match=r"not the same network.*of another shape"):
         train("tiny", cache, tmp_path / "wide", {**overrides, "dim": 48, "init_from": str(tmp_path / "m1")},
               progress=False)
