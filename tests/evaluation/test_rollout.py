@@ -11,6 +11,7 @@ import gzip
 import json
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from diffplan.cli import main
 from diffplan.errors import DataError
 from diffplan.evaluation import rollout
 from diffplan.evaluation.planners import PlannerSpec
-from diffplan.evaluation.rollout import MAX_CANDIDATES, PLAN_STRIDE, from_run
+from diffplan.evaluation.rollout import MAX_CANDIDATES, MAX_PREDICTED, PLAN_STRIDE, PREDICTION_STRIDE, from_run
 from diffplan.evaluation.runner import evaluate, evaluate_scenario
 from diffplan.sim.simulator import SimConfig
 from tests.scenes import road_scenario
@@ -78,13 +79,14 @@ def test_round_trip_keeps_everything_to_the_centimetre(pdm_run: tuple, tmp_path:
     path = rollout.write(rec, tmp_path / f"{rollout.safe_name(rec.scenario_id)}.json.gz")
     assert path.name == "road_with_lead.json.gz"
     back = rollout.read(path)
-    for name in ("times", "ego", "expert", "agents", "plans", "candidates", "agent_size"):
+    for name in ("times", "ego", "expert", "agents", "plans", "candidates", "agent_size", "predictions"):
         a, b = getattr(rec, name), getattr(back, name)
         assert a.shape == b.shape, name
         np.testing.assert_allclose(b, a, atol=0.006, err_msg=name)  # rounded to 0.01 m (angles 0.001 rad)
         assert (np.isnan(a) == np.isnan(b)).all(), name
     assert back.agent_ids == rec.agent_ids and (back.agent_types == rec.agent_types).all()
     assert (back.lights == rec.lights).all() and back.lights.shape == rec.lights.shape
+    assert back.prediction_types.shape == rec.prediction_types.shape
     assert len(back.map.centerlines) == len(rec.map.centerlines) > 0
     assert (back.scenario_id, back.score, back.failure) == (rec.scenario_id, rec.score, rec.failure)
 
@@ -111,6 +113,8 @@ def _write_doc(path: Path, doc: object) -> Path:
     (lambda d: d.update(candidates=[[]]), "candidates"),
     (lambda d: d["map"].update(drivable=[[[0, 0], [1]]]), "map.drivable[0]"),
     (lambda d: d.update(lights=[[7]] * len(d["times"])), "lights"),
+    (lambda d: d.update(lights=[[0]] * len(d["times"])), "lights"),  # a light but no stop line
+    (lambda d: d.update(prediction_types=[[5]] * len(d["plans"])), "prediction_types"),
     (lambda d: d.update(score="high"), "score"),
     (lambda d: d.update(scenario_id=["x"]), "scenario_id"),
 ])
@@ -177,3 +181,35 @@ def test_no_rollouts_when_asked_and_the_evaluation_is_the_same(tmp_path: Path) -
     with_records = evaluate(scenarios, PlannerSpec("idm"), SimConfig(), progress=False, on_rollout=seen.append)
     plain = evaluate(scenarios, PlannerSpec("idm"), SimConfig(), progress=False)
     assert [r.score for r in with_records] == [r.score for r in plain] and len(seen) == 1
+
+
+def test_the_learned_planners_predictions_and_the_stop_lines_are_recorded(data_root: Path) -> None:
+    """A real signalised TAF-BW scenario with an (untrained) learned planner: each step's predicted
+    agent futures as the planner returned them, and a stop line across each signalled lane's entry."""
+    import torch
+
+    from diffplan.evaluation.scenarios import load_scenarios
+    from diffplan.model.config import preset
+    from diffplan.model.planner_model import PlannerModel
+    from diffplan.planning.learned import LearnedPlanner
+    from diffplan.sim.simulator import run_scenario
+
+    scn = next(s for s in load_scenarios([data_root / "tafbw"], progress=False) if s.traffic_lights.lane_ids)
+    torch.manual_seed(0)
+    planner = LearnedPlanner(PlannerModel(preset("tiny")))
+    run = run_scenario(scn, planner, SimConfig(steps=20))
+    assert run.failure == ""
+    rec = from_run(run, SimpleNamespace(score=0.5, failure=""))  # from_run reads a result's score and failure
+    last = run.plans[-1].predictions
+    assert last is not None and len(last.xy) > 0
+    n = min(len(last.types), MAX_PREDICTED)
+    assert (rec.prediction_types[-1, :n] == last.types[:n]).all()
+    np.testing.assert_allclose(rec.predictions[-1, :n], last.xy[:n, PREDICTION_STRIDE - 1:: PREDICTION_STRIDE])
+    lit = [lid for lid in scn.traffic_lights.lane_ids if lid in scn.map.lanes]
+    entries = {tuple(np.round(scn.map.lanes[lid].left_boundary[0, :2], 6)) for lid in lit}
+    assert rec.map.stop_lines and all(tuple(np.round(s[0], 6)) in entries for s in rec.map.stop_lines)
+    k = 5
+    want = [int(scn.traffic_lights.state_at(lid, scn.current_step + k)) for lid in lit
+            if tuple(np.round(scn.map.lanes[lid].left_boundary[0, :2], 6))
+            in {tuple(np.round(s[0], 6)) for s in rec.map.stop_lines}]
+    assert sorted(rec.lights[k].tolist()) == sorted(want)

@@ -199,7 +199,7 @@ def test_the_refinements_heading_hold_can_be_chosen_at_inference(run_dir: Path) 
 def test_every_step_carries_the_models_top_candidates_in_the_world_frame(run_dir: Path) -> None:
     """Recorded candidates: the top queries by score, then the reference-free plan, as world poses."""
     planner = LearnedPlanner.from_checkpoint(str(run_dir))
-    run = run_scenario(road_scenario([(0.0, 0.0, 0.0, 8.0)], steps=60), planner, SimConfig())
+    run = run_scenario(road_scenario([(0.0, 0.0, 0.0, 8.0), (30.0, 3.5, 0.0, 6.0)], steps=60), planner, SimConfig())
     assert run.failure == "" and len(run.plans) == run.log.num_steps - 1
     out = planner.last_output
     last = run.plans[-1].candidates
@@ -214,6 +214,14 @@ def test_every_step_carries_the_models_top_candidates_in_the_world_frame(run_dir
     best, _ = subject_to_world(out.trajectories[0].reshape(-1, 80, 4)[int(np.argmax(scores))].numpy(), origin,
                                run.log.vehicle)
     np.testing.assert_allclose(last[0], best, atol=1e-9)
+    # the predictions: the head's futures of the agents seen now, rotated into the world (box centres)
+    pred = run.plans[-1].predictions
+    seen = planner.last_batch.agent_valid[0, :, -1].numpy()
+    assert pred is not None and len(pred.xy) == int(seen.sum()) >= 1
+    sub = out.prediction[0].numpy()[seen]
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    np.testing.assert_allclose(pred.xy[..., 0], origin[0] + c * sub[..., 0] - s * sub[..., 1], atol=1e-5)
+    np.testing.assert_allclose(pred.xy[..., 1], origin[1] + s * sub[..., 0] + c * sub[..., 1], atol=1e-5)
 
 
 @pytest.mark.parametrize("device", ["bogus", "cuda:7", "meta", "cuda:x"])

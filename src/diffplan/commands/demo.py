@@ -210,7 +210,7 @@ def demo_cmd(args: argparse.Namespace) -> int:
     shown = max(learned, key=lambda r: (r.score, r.scenario_id))
     scn = next(s for s in scenarios if s.id == shown.scenario_id)
     _, run_result = evaluate_scenario(scn, labelled[0][1], SimConfig(mode="reactive"))
-    gif = animate_log(run_result.log, out / "rollout.gif", title=f"learned planner, {scn.id}")
+    gif = animate_log(run_result.log, out / "rollout.gif", title=f"learned planner, {scn.id}", plans=run_result.plans)
     aug = manifest.options["augmentation"]
     info = {"data_note": data_note, "num_samples": manifest.num_samples, "augment": aug["mode"],
             "subjects": aug["subjects"], "sample_every_s": aug["sample_every"] * DT, "split": manifest.split,

@@ -59,7 +59,7 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
             if sid not in by_id:
                 raise DiffplanError(f"--animate-ids: unknown scenario {sid!r}")
             result, run = evaluate_scenario(by_id[sid], spec, cfg)  # deterministic: same run again
-            p = animate_log(run.log, out / "animations" / f"{sid}.gif",
+            p = animate_log(run.log, out / "animations" / f"{sid}.gif", plans=run.plans,
                             title=f"{sid} score {result.score:.2f}")
             console.print(f"animation: {p}")
     console.print(f"summary: {out / 'summary.json'}")

@@ -30,7 +30,7 @@ import shapely
 from numpy.typing import NDArray
 
 from diffplan.errors import DataError
-from diffplan.scenario.datatypes import AgentType
+from diffplan.scenario.datatypes import AgentType, LightState
 
 FORMAT = "diffplan.rollout/1"
 #: map pieces and agents are kept within this distance (m) of the ego's driven path or the expert's
@@ -39,6 +39,10 @@ MARGIN_M = 60.0
 PLAN_STRIDE = 4
 #: at most this many candidates per step are kept (best first)
 MAX_CANDIDATES = 8
+#: the predicted futures of at most this many agents per step (the model's nearest), every
+#: PREDICTION_STRIDE-th point (1 s apart)
+MAX_PREDICTED = 10
+PREDICTION_STRIDE = 10
 #: the largest record read back (bytes, decompressed): a 15 s run with 300 agents is about 1 MB
 MAX_BYTES = 64 * 1024 * 1024
 
@@ -54,7 +58,7 @@ class MapLayer:
     drivable: tuple[FloatArray, ...] = ()  # exterior rings of the drivable area's pieces
     crosswalks: tuple[FloatArray, ...] = ()
     route: tuple[FloatArray, ...] = ()  # centrelines of the route's lanes
-    light_lanes: tuple[FloatArray, ...] = ()  # centrelines of the lanes with a signal (``Rollout.lights``)
+    stop_lines: tuple[FloatArray, ...] = ()  # (2, 2) across the entry of each signalled lane (``Rollout.lights``)
 
 
 @dataclass(frozen=True, eq=False)
@@ -66,8 +70,10 @@ class Rollout:
     box-centre x, y, heading (NaN where the agent is not observed), agent_ids (N,), agent_types
     (N,) ``AgentType`` values, agent_size (N, 2) length, width; plans (S, P, 2) the box-centre path
     the planner returned at step k (S = T - 1 executed steps; NaN-padded), candidates (S, C, P, 2)
-    its alternatives, best first (NaN-padded; C = 0 for a planner that shows none); lights (T, L)
-    ``LightState`` of ``map.light_lanes`` per step.
+    its alternatives, best first (NaN-padded; C = 0 for a planner that shows none); predictions
+    (S, A, Q, 2) the agents' futures the planner predicted at step k (box centres, NaN-padded; A = 0
+    for a planner that predicts none) and prediction_types (S, A) their ``AgentType`` (-1: padding);
+    lights (T, L) ``LightState`` at ``map.stop_lines`` per step.
     """
 
     scenario_id: str
@@ -87,6 +93,8 @@ class Rollout:
     agents: FloatArray
     plans: FloatArray
     candidates: FloatArray
+    predictions: FloatArray
+    prediction_types: NDArray[np.int64]
     lights: NDArray[np.int64]
     map: MapLayer
 
@@ -165,6 +173,7 @@ def from_run(run: Any, result: Any) -> Rollout:
         if c:
             candidates[k, : len(c)] = _pad(c, length)
 
+    predictions, prediction_types = _predictions(run.plans)
     layer, light_ids = _map_layer(scn, anchor)
     tl = scn.traffic_lights
     lights = np.array([[int(tl.state_at(lid, s0 + k)) for lid in light_ids] for k in range(t)],
@@ -176,7 +185,23 @@ def from_run(run: Any, result: Any) -> Rollout:
                    times=np.asarray(log.timestamps, np.float64), ego=ego_rows,
                    ego_size=(float(vehicle.length), float(vehicle.width)), expert=expert,
                    agent_ids=tuple(str(i) for i in a.ids[rows]), agent_types=types, agent_size=size,
-                   agents=agents, plans=plans, candidates=candidates, lights=lights, map=layer)
+                   agents=agents, plans=plans, candidates=candidates, predictions=predictions,
+                   prediction_types=prediction_types, lights=lights, map=layer)
+
+
+def _predictions(plans: Sequence[Any]) -> tuple[FloatArray, NDArray[np.int64]]:
+    """Every step's predicted agent futures (S, A, Q, 2) and their types (S, A), padded."""
+    kept = [(p.predictions.xy[:MAX_PREDICTED, PREDICTION_STRIDE - 1:: PREDICTION_STRIDE],
+             p.predictions.types[:MAX_PREDICTED]) if p.predictions is not None else (np.zeros((0, 0, 2)), np.zeros(0))
+            for p in plans]
+    a = max((len(t) for _, t in kept), default=0)
+    q = max((xy.shape[1] for xy, _ in kept), default=0)
+    xy_out = np.full((len(plans), a, q, 2), np.nan)
+    types_out = np.full((len(plans), a), -1, dtype=np.int64)
+    for k, (xy, types) in enumerate(kept):
+        xy_out[k, : xy.shape[0], : xy.shape[1]] = xy
+        types_out[k, : len(types)] = types
+    return xy_out, types_out
 
 
 def _map_layer(scn: Any, anchor: FloatArray) -> tuple[MapLayer, list[str]]:
@@ -194,11 +219,13 @@ def _map_layer(scn: Any, anchor: FloatArray) -> tuple[MapLayer, list[str]]:
                   if isinstance(p, shapely.Polygon) and not p.is_empty)
     crosswalks = tuple(np.asarray(c, np.float64) for c in lane_map.crosswalks if _near(np.asarray(c), anchor, MARGIN_M))
     lanes = [lane_map.lanes[lid] for lid in ids]
+    stops = tuple(np.stack([lane_map.lanes[lid].left_boundary[0, :2], lane_map.lanes[lid].right_boundary[0, :2]])
+                  for lid in light_ids)  # a signal controls the lane from its entry: the stop line
     layer = MapLayer(centerlines=tuple(ln.centerline[:, :2] for ln in lanes),
                      boundaries=tuple(b[:, :2] for ln in lanes for b in (ln.left_boundary, ln.right_boundary)),
                      drivable=rings, crosswalks=crosswalks,
                      route=tuple(lane_map.lanes[lid].centerline[:, :2] for lid in ids if lid in route),
-                     light_lanes=tuple(lane_map.lanes[lid].centerline[:, :2] for lid in light_ids))
+                     stop_lines=stops)
     return layer, light_ids
 
 
@@ -219,7 +246,8 @@ def as_dict(r: Rollout) -> dict[str, Any]:
         "times": _encode(r.times, 3), "ego": _encode(r.ego, 3), "ego_size": [round(v, 3) for v in r.ego_size],
         "expert": _encode(r.expert, 2), "agent_ids": list(r.agent_ids), "agent_types": r.agent_types.tolist(),
         "agent_size": _encode(r.agent_size, 2), "agents": _encode(r.agents, 3), "plans": _encode(r.plans, 2),
-        "candidates": _encode(r.candidates, 2), "lights": r.lights.tolist(),
+        "candidates": _encode(r.candidates, 2), "predictions": _encode(r.predictions, 2),
+        "prediction_types": r.prediction_types.tolist(), "lights": r.lights.tolist(),
         "map": {k: [_encode(p, 2) for p in getattr(m, k)] for k in MapLayer.__dataclass_fields__},
     }
 
@@ -335,6 +363,11 @@ def _parse(path: Path, data: dict[str, Any]) -> Rollout:
     if s > max(t - 1, 0):
         raise DataError(path, "plans", plans.shape, f"more plans than the {t - 1} executed steps")
     candidates = f.array("candidates", f.get("candidates"), (s, None, p, 2))
+    predictions = f.array("predictions", f.get("predictions"), (s, None, None, 2))
+    prediction_types = f.array("prediction_types", f.get("prediction_types"), (s, predictions.shape[1]), np.int64)
+    bad = [int(v) for v in prediction_types.reshape(-1) if int(v) != -1 and int(v) not in known]
+    if bad:
+        raise DataError(path, "prediction_types", bad[0], f"not an AgentType ({sorted(known)}) or -1")
     lights = f.array("lights", f.get("lights"), (t, None), np.int64)
     layer = f.get("map")
     if not isinstance(layer, dict):
@@ -345,11 +378,16 @@ def _parse(path: Path, data: dict[str, Any]) -> Rollout:
         if not isinstance(items, list):
             raise DataError(path, f"map.{key}", _short(items), "not a list of polylines")
         pieces[key] = tuple(f.array(f"map.{key}[{i}]", v, (None, 2)) for i, v in enumerate(items))
-    if lights.shape[1] != len(pieces["light_lanes"]):
-        raise DataError(path, "lights", lights.shape, f"not one column per light lane ({len(pieces['light_lanes'])})")
+    states = {int(v) for v in LightState}
+    odd = [int(v) for v in lights.reshape(-1) if int(v) not in states]
+    if odd:
+        raise DataError(path, "lights", odd[0], f"not a LightState ({sorted(states)})")
+    if lights.shape[1] != len(pieces["stop_lines"]):
+        raise DataError(path, "lights", lights.shape, f"not one column per stop line ({len(pieces['stop_lines'])})")
     return Rollout(scenario_id=f.text("scenario_id"), scenario_type=f.text("scenario_type"), source=f.text("source"),
                    planner=f.text("planner"), mode=f.text("mode"), score=f.number("score"), failure=f.text("failure"),
                    times=times, ego=ego, ego_size=(float(size[0]), float(size[1])),
                    expert=f.array("expert", f.get("expert"), (t, 2)), agent_ids=tuple(ids), agent_types=types,
                    agent_size=f.array("agent_size", f.get("agent_size"), (n, 2)), agents=agents, plans=plans,
-                   candidates=candidates, lights=lights, map=MapLayer(**pieces))
+                   candidates=candidates, predictions=predictions, prediction_types=prediction_types, lights=lights,
+                   map=MapLayer(**pieces))

@@ -55,20 +55,31 @@ class PlannerInput:
 
 
 @dataclass(frozen=True, eq=False)
+class AgentPredictions:
+    """What a planner expects the other agents to do: ``xy`` (A, T, 2) world box-centre positions
+    at dt, 2 dt, ... after now, ``types`` (A,) their ``AgentType`` values. Recorded and drawn only."""
+
+    xy: NDArray[np.float64]
+    types: NDArray[np.int64]
+    dt: float = DT
+
+
+@dataclass(frozen=True, eq=False)
 class Trajectory:
     """Planned rear-axle poses (K, 3) = (x, y, heading) in the world frame at t = dt, 2 dt, ... K dt
     after now, with optional speeds (K,). ``start_pose`` (3,) is the plan's pose at t = 0; without
     it the tracker takes the ego's current pose. A planner whose plan starts elsewhere (nuPlan's IDM
     planner starts on the route centreline) gives it, so the tracker sees the lateral offset.
     ``candidates`` (C, K', 3): world rear-axle poses of the alternatives the planner weighed this
-    step, best first (the learned planner's top queries, PDM-Closed's proposals); only recorded
-    and drawn, never driven."""
+    step, best first (the learned planner's top queries, PDM-Closed's proposals); ``predictions``
+    the agents' futures the planner predicted. Both are only recorded and drawn, never driven."""
 
     poses: NDArray[np.float64]
     speeds: NDArray[np.float64] | None = None
     dt: float = DT
     start_pose: NDArray[np.float64] | None = None
     candidates: NDArray[np.float64] | None = None
+    predictions: AgentPredictions | None = None
 
     def validate(self) -> Trajectory:
         p = np.asarray(self.poses)

@@ -54,7 +54,7 @@ from diffplan.model.config import PLAN_HEADINGS, PlannerModelConfig
 from diffplan.model.optimizer.from_batch import BatchRefiner, RefineStats
 from diffplan.model.optimizer.residuals import SPEED_FORMS
 from diffplan.model.planner_model import PlannerModel, PlannerOutput, sanitize_batch
-from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
+from diffplan.planning.interface import AgentPredictions, Planner, PlannerInitialization, PlannerInput, Trajectory
 from diffplan.sim.datatypes import VehicleParameters
 
 if TYPE_CHECKING:
@@ -161,6 +161,7 @@ class LearnedPlanner(Planner):
         torch.set_flush_denormal(True)
         self._init: PlannerInitialization | None = None
         self.last_output: PlannerOutput | None = None
+        self.last_batch: PlanningBatch | None = None  # the features of the last step (with last_output)
         self.timings: list[tuple[float, float]] = []  # (features ms, model ms) per step
         self._remote = False  # whether F_sem comes from set_semantic_feature (an LLM node)
         self._remote_feature: torch.Tensor | None = None  # (1, 1, D) or None: the no-feature path
@@ -271,19 +272,29 @@ class LearnedPlanner(Planner):
         t3 = time.perf_counter()
         self.timings.append(((t1 - t0) * 1e3, (t3 - t2) * 1e3))
         self.semantic_ms.append((t2 - t1) * 1e3)
-        self.last_output = out
+        self.last_output, self.last_batch = out, batch
         plan = out.best
         refined = None
         if self.refinement is not None:
             plan = refined = self._refine(batch, out)
             self.refine_ms.append((time.perf_counter() - t3) * 1e3)
-        candidates = self._candidates(out, origin)
+        candidates, predictions = self._candidates(out, origin), self._predictions(out, batch, origin)
         if self._post_pdm is not None:
             chosen = self._post_process(inp, out, refined, origin)
             if chosen is not None:
-                return replace(chosen, candidates=candidates)
+                return replace(chosen, candidates=candidates, predictions=predictions)
         poses, speeds = subject_to_world(self._headed(plan[0].cpu().numpy()), origin, self._init.vehicle)
-        return Trajectory(poses=poses, speeds=speeds, candidates=candidates)
+        return Trajectory(poses=poses, speeds=speeds, candidates=candidates, predictions=predictions)
+
+    @staticmethod
+    def _predictions(out: PlannerOutput, batch: PlanningBatch, origin: NDArray[np.float64]) -> AgentPredictions:
+        """The prediction head's futures of the agents observed now, as world box-centre x, y."""
+        now = batch.agent_valid[0, :, -1].cpu().numpy()
+        sub = out.prediction[0].detach().cpu().double().numpy()[now]  # (A, T, 3) subject frame
+        x0, y0, th0 = (float(v) for v in origin)
+        c, s = np.cos(th0), np.sin(th0)
+        xy = np.stack([x0 + c * sub[..., 0] - s * sub[..., 1], y0 + s * sub[..., 0] + c * sub[..., 1]], axis=-1)
+        return AgentPredictions(xy, batch.agent_type[0].cpu().numpy()[now].astype(np.int64))
 
     def _candidates(self, out: PlannerOutput, origin: NDArray[np.float64]) -> NDArray[np.float64]:
         """World rear-axle poses (C, T, 3) of the RECORDED_CANDIDATES highest-score queries and the

@@ -50,8 +50,21 @@ def draw_map(ax: Axes, scn: Scenario, step: int, center: NDArray[np.float64], ex
             ax.plot(cl[:, 0], cl[:, 1], color="#cccccc", lw=0.6, ls="--", zorder=1)
         if scn.traffic_lights.lane_ids and step < scn.traffic_lights.states.shape[1]:
             state = scn.traffic_lights.state_at(lid, step)
-            if state in LIGHT_COLORS:
-                ax.plot(cl[:, 0], cl[:, 1], color=LIGHT_COLORS[state], lw=1.8, zorder=2)
+            if state in LIGHT_COLORS:  # on the stop line: across the lane's entry, not along its connector
+                stop = np.stack([lane.left_boundary[0, :2], lane.right_boundary[0, :2]])
+                ax.plot(stop[:, 0], stop[:, 1], color=LIGHT_COLORS[state], lw=3.0, solid_capstyle="butt", zorder=5)
+
+
+def draw_scale_bar(ax: Axes, metres: float = 10.0) -> None:
+    """A ``metres`` scale bar in the lower left corner of a BEV axes (equal aspect, in metres)."""
+    from matplotlib.offsetbox import AnchoredOffsetbox, AuxTransformBox, HPacker, TextArea
+    from matplotlib.patches import Rectangle
+
+    bar = AuxTransformBox(ax.transData)
+    bar.add_artist(Rectangle((0, 0), metres, 0, edgecolor="k", facecolor="none", lw=2))
+    box = HPacker(children=[bar, TextArea(f"{metres:g} m", textprops={"fontsize": 7})], align="center", pad=0,
+                  sep=4)
+    ax.add_artist(AnchoredOffsetbox(loc="lower left", child=box, pad=0.4, frameon=False, borderpad=0.5))
 
 
 def draw_agents(ax: Axes, scn: Scenario, step: int, ego_box: NDArray[np.float64] | None = None,
@@ -105,6 +118,7 @@ def render_scenario(scn: Scenario, step: int | None = None, extent: float = 50.0
     ax.set_xlim(center[0] - extent, center[0] + extent)
     ax.set_ylim(center[1] - extent, center[1] + extent)
     ax.set_aspect("equal")
+    draw_scale_bar(ax)
     ax.set_title(title or f"{scn.id}  t={scn.timestamps[step] - scn.timestamps[0]:.1f} s"
                  + (f"  [{scn.metadata.scenario_type}]" if scn.metadata.scenario_type else ""), fontsize=9)
     ax.set_xlabel("x [m]")

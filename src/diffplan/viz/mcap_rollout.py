@@ -2,8 +2,9 @@
 
 ``diffplan evaluate … --mcap DIR`` writes one file per scenario with ``McapRecorder``'s topics:
 the map once at t = 0, then per simulated step (k · 0.1 s) the ego (box centre), the agents seen
-at that step, the traffic lights and the plan with its candidates (every executed step, so one
-plan fewer than steps), and the ``/ego/state`` time series. The record keeps every
+at that step, the traffic lights (on their stop lines) and the plan with its candidates (every
+executed step, so one plan fewer than steps), and the ``/ego/state`` time series. The agents'
+predicted futures of the record are not written (``McapRecorder`` has no topic for them). The record keeps every
 ``PLAN_STRIDE``-th plan point (0.4 s apart), so the plans drawn are those points.
 """
 
@@ -44,8 +45,8 @@ def write_rollout_mcap(record: Rollout, path: str | Path) -> Path:
             size = record.agent_size[seen]
             rec.agents(t, [str(i) for i in ids[seen]], record.agent_types[seen], a[:, 0], a[:, 1], a[:, 2],
                        size[:, 0], size[:, 1])
-            if m.light_lanes:
-                rec.lights(t, m.light_lanes, record.lights[k])
+            if m.stop_lines:
+                rec.lights(t, m.stop_lines, record.lights[k])
             if k < len(record.plans):
                 plan = _finite_prefix(record.plans[k])
                 if len(plan) >= 2:

@@ -207,6 +207,10 @@ const Board = (() => {
     const play = el("button", {id: "play", text: "play"});
     const clock = el("span", {id: "clock"});
     app.append(el("div", {cls: "player"}, play, slider, clock));
+    app.append(el("p", {cls: "legend", text: "ego (red box, its driven path solid red) · plan (blue) and its "
+      + "candidates (light blue) · expert's logged path (dotted) · route (green) · agents by type: vehicle blue, "
+      + "pedestrian orange, cyclist purple, static grey, their predicted futures dashed · lights on their stop "
+      + "lines"}));
     const grid = el("div", {cls: "rollouts"});
     app.append(grid);
     const views = S.rollouts.map((r) => {
@@ -267,10 +271,6 @@ const Board = (() => {
     m.boundaries.forEach((b) => stroke(b, "#b0b0b0", 0.8));
     m.centerlines.forEach((c) => stroke(c, "#cccccc", 0.8, [4, 4]));
     m.route.forEach((c) => stroke(c, "rgba(85,168,104,0.5)", 3));
-    m.light_lanes.forEach((c, i) => {
-      const state = r.lights[k] ? r.lights[k][i] : undefined;
-      if (state in LIGHT_COLORS) stroke(c, LIGHT_COLORS[state], 2.2);
-    });
     stroke(r.expert, "#555555", 1, [2, 3]);
     const box = (x, y, h, len, wid, fill, edge) => {
       const c = Math.cos(h), s = Math.sin(h);
@@ -288,12 +288,23 @@ const Board = (() => {
     });
     const plan = k < r.plans.length ? k : r.plans.length - 1;
     if (plan >= 0) {
+      (r.predictions[plan] || []).forEach((p, i) => {
+        const t = r.prediction_types[plan][i];
+        if (t >= 0) stroke(p, AGENT_COLORS[t] || "#7f7f7f", 1.2, [3, 2]);
+      });
       (r.candidates[plan] || []).forEach((c) => stroke([r.ego[k], ...c], "rgba(31,119,180,0.35)", 1));
       stroke([r.ego[k], ...r.plans[plan]], PLAN, 2.5);
     }
+    m.stop_lines.forEach((line, i) => {  // lights on their stop lines, over the lanes and paths
+      const state = r.lights[k] ? r.lights[k][i] : undefined;
+      if (state in LIGHT_COLORS) stroke(line, LIGHT_COLORS[state], 4);
+    });
     stroke(r.ego.slice(0, k + 1), EGO, 1.5);
     const [ex, ey, eh, ev] = r.ego[k];
     box(ex, ey, eh, r.ego_size[0], r.ego_size[1], EGO, "#000000");
+    ctx.lineWidth = 2; ctx.strokeStyle = "#000000";  // a 10 m scale bar, bottom left
+    ctx.beginPath(); ctx.moveTo(12, H - 14); ctx.lineTo(12 + 10 * scale, H - 14); ctx.stroke();
+    ctx.fillStyle = "#000000"; ctx.font = "11px sans-serif"; ctx.fillText("10 m", 14, H - 19);
     v.caption.textContent = `t = ${r.times[k].toFixed(1)} s · v = ${ev.toFixed(1)} m/s · `
       + `${r.candidates[plan] ? r.candidates[plan].length : 0} candidates`;
   }
