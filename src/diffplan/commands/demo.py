@@ -8,7 +8,8 @@
 4. evaluate it closed loop (non-reactive and reactive), raw and with PLUTO's post-processing
    (``post=pdm``, the paper's "PLUTO" row), next to IDM and PDM-Closed on scenarios cut from the
    validation recordings,
-5. print the score table and write ``report.md``, ``summary.json`` and a rollout GIF to ``-o``.
+5. print the score table and write ``report.md``, ``summary.json``, a rollout GIF and the evaluation
+   board (``board/index.html``, over ``runs/<planner>-<mode>/``) to ``-o``.
 """
 
 from __future__ import annotations
@@ -23,8 +24,10 @@ from typing import Any
 
 from rich.console import Console
 
+from diffplan.board.build import build_board
+from diffplan.evaluation import rollout
 from diffplan.evaluation.planners import PlannerSpec
-from diffplan.evaluation.report import SHORT, metric_means, score_interval, wide_console
+from diffplan.evaluation.report import SHORT, metric_means, score_interval, summary, wide_console, write_summary
 from diffplan.evaluation.runner import ScenarioResult, evaluate_grid, evaluate_scenario
 from diffplan.evaluation.scenarios import round_robin, validation_scenarios
 from diffplan.evaluation.stats import paired_difference
@@ -182,9 +185,19 @@ def demo_cmd(args: argparse.Namespace) -> int:
     labelled = [(label, PlannerSpec("learned", str(run), options)) for label, options in LEARNED_ROWS]
     labelled += [("idm", PlannerSpec("idm")), ("pdm-closed", PlannerSpec("pdm-closed"))]
     runs = [(label, spec, SimConfig(mode=mode)) for mode in ("nonreactive", "reactive") for label, spec in labelled]
-    grid = evaluate_grid(scenarios, [(spec, cfg) for _, spec, cfg in runs], workers=args.workers)
+    folders = [out / "runs" / f"{label}-{'NR' if cfg.mode == 'nonreactive' else 'R'}" for label, _, cfg in runs]
+    for f in folders:  # records of an earlier demo here would mix in
+        shutil.rmtree(f, ignore_errors=True)
+
+    def record(k: int, rec: rollout.Rollout) -> None:
+        rollout.write(rec, folders[k] / "rollouts" / f"{rollout.safe_name(rec.scenario_id)}.json.gz")
+
+    grid = evaluate_grid(scenarios, [(spec, cfg) for _, spec, cfg in runs], workers=args.workers, on_rollout=record)
     results: dict[tuple[str, str], list[ScenarioResult]] = {
         (label, str(cfg.mode)): row for (label, _, cfg), row in zip(runs, grid)}
+    for (_, spec, cfg), row, folder in zip(runs, grid, folders, strict=True):
+        write_summary(folder / "summary.json", summary(row, spec.name, str(cfg.mode), [str(d) for d in data]))
+    board = build_board(folders, out / "board")
     _stage(console, "5/5 report")
     rows = _table_rows(results)
     from rich.table import Table
@@ -219,5 +232,6 @@ def demo_cmd(args: argparse.Namespace) -> int:
     (out / "report.md").write_text(_markdown(rows, paired, info))
     (out / "summary.json").write_text(json.dumps({"rows": rows, "paired": paired, **{k: v for k, v in info.items()
                                                                    if k != "data_note"}}, indent=2, default=str))
-    console.print(f"report: {out / 'report.md'}  animation: {gif}  ({info['wall_s']:.0f} s)")
+    console.print(f"report: {out / 'report.md'}  animation: {gif}  board: {board.out / 'index.html'}  "
+                  f"({info['wall_s']:.0f} s)")
     return 0

@@ -161,18 +161,19 @@ def evaluate(scenarios: Sequence[Scenario], spec: PlannerSpec, cfg: SimConfig, w
              on_result: Callable[[ScenarioResult], None] | None = None,
              on_rollout: Callable[[Rollout], None] | None = None) -> list[ScenarioResult]:
     """Results in the order of ``scenarios``."""
-    return evaluate_grid(scenarios, [(spec, cfg)], workers, ray_address, progress, on_result, on_rollout)[0]
+    each = None if on_rollout is None else (lambda _, record: on_rollout(record))
+    return evaluate_grid(scenarios, [(spec, cfg)], workers, ray_address, progress, on_result, each)[0]
 
 
 def evaluate_grid(scenarios: Sequence[Scenario], runs: Sequence[tuple[PlannerSpec, SimConfig]], workers: int = 1,
                   ray_address: str | None = None, progress: bool = True,
                   on_result: Callable[[ScenarioResult], None] | None = None,
-                  on_rollout: Callable[[Rollout], None] | None = None) -> list[list[ScenarioResult]]:
+                  on_rollout: Callable[[int, Rollout], None] | None = None) -> list[list[ScenarioResult]]:
     """Every (planner, config) of ``runs`` on every scenario, as one pool of tasks when
     ``workers > 1`` or ``ray_address`` is given (``parallel_map``): per run, the results in the
     order of ``scenarios``; ``on_result`` sees each one as it finishes, and ``on_rollout``, when
-    given, the record of each run (``evaluation.rollout``; made in the worker, so recording costs
-    the pool nothing but the transfer)."""
+    given, the index into ``runs`` and the record of each scenario run (``evaluation.rollout``;
+    made in the worker, so recording costs the pool nothing but the transfer)."""
     tasks = [(k, i) for k in range(len(runs)) for i in range(len(scenarios))]
     results: list[list[ScenarioResult | None]] = [[None] * len(scenarios) for _ in runs]
     desc = runs[0][0].name + f" {runs[0][1].mode}" if len(runs) == 1 else f"{len(runs)} planner runs"
@@ -189,6 +190,6 @@ def evaluate_grid(scenarios: Sequence[Scenario], runs: Sequence[tuple[PlannerSpe
             if on_result:
                 on_result(res)
             if on_rollout and record is not None:
-                on_rollout(record)
+                on_rollout(k, record)
             bar.update(1)
     return [[r for r in row if r is not None] for row in results]
