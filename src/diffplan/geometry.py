@@ -148,6 +148,13 @@ def interpolate_pose(polyline: NDArray[np.floating], s: NDArray[np.floating]) ->
     return np.stack([x, y, np.arctan2(d[:, 1], d[:, 0])], axis=-1)
 
 
+def shift_along_heading(poses: NDArray[np.floating], d: float) -> FloatArray:
+    """x, y (..., 2) of poses (..., 3) moved ``d`` metres along their headings (e.g. a vehicle's
+    rear axle to its box centre)."""
+    p = np.asarray(poses, dtype=np.float64)
+    return np.stack([p[..., 0] + d * np.cos(p[..., 2]), p[..., 1] + d * np.sin(p[..., 2])], axis=-1)
+
+
 def box_corners(x: NDArray[np.floating], y: NDArray[np.floating], heading: NDArray[np.floating],
                 length: NDArray[np.floating], width: NDArray[np.floating]) -> FloatArray:
     """Corners (..., 4, 2) of oriented boxes centred at (x, y): front-left, rear-left, rear-right, front-right."""

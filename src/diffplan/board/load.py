@@ -17,25 +17,13 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from diffplan.errors import DataError
 from diffplan.evaluation.rollout import safe_name
-
-
-@dataclass(frozen=True)
-class ScenarioRow:
-    """One scenario's outcome in one run: score in [0, 1], metric scores (None: not scored)."""
-
-    scenario_id: str
-    scenario_type: str
-    source: str
-    score: float
-    metrics: dict[str, float | None]
-    failure: str
-    reasons: dict[str, str] = field(default_factory=dict)
+from diffplan.evaluation.runner import ScenarioResult
 
 
 @dataclass(frozen=True)
@@ -47,7 +35,7 @@ class BoardRun:
     planner: str
     mode: str
     path: str
-    rows: tuple[ScenarioRow, ...]
+    rows: tuple[ScenarioResult, ...]
     rollouts: Path | None = None
 
     def rollout_path(self, scenario_id: str) -> Path | None:
@@ -75,11 +63,11 @@ def _number(path: Path, where: str, value: Any, unit: bool = True) -> float:
     return float(value)
 
 
-def _rows(path: Path, items: Any, where: str) -> tuple[ScenarioRow, ...]:
+def _rows(path: Path, items: Any, where: str) -> tuple[ScenarioResult, ...]:
     """Per-scenario results as ``summary.json`` (``id``) or the store (``scenario_id``) writes them."""
     if not isinstance(items, list) or not items:
         raise DataError(path, where, type(items).__name__, "a non-empty list of per-scenario results")
-    rows: list[ScenarioRow] = []
+    rows: list[ScenarioResult] = []
     seen: set[str] = set()
     for i, item in enumerate(items):
         at = f"{where}[{i}]"
@@ -102,7 +90,7 @@ def _rows(path: Path, items: Any, where: str) -> tuple[ScenarioRow, ...]:
         for k, v in texts.items():
             if not isinstance(v, str):
                 raise DataError(path, f"{at}.{k}", v, "a string")
-        rows.append(ScenarioRow(sid, texts["type"] or texts["scenario_type"], texts["source"],
+        rows.append(ScenarioResult(sid, texts["type"] or texts["scenario_type"], texts["source"],
                                 _number(path, f"{at}.score", item.get("score")), clean, texts["failure"],
                                 {str(k): v for k, v in reasons.items()}))
     return tuple(rows)

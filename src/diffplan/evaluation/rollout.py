@@ -30,6 +30,7 @@ import shapely
 from numpy.typing import NDArray
 
 from diffplan.errors import DataError
+from diffplan.geometry import shift_along_heading
 from diffplan.scenario.datatypes import AgentType, LightState
 
 FORMAT = "diffplan.rollout/1"
@@ -104,11 +105,6 @@ class Rollout:
 
 
 # ----------------------------------------------------------------------------- from a run
-def _centre(poses: FloatArray, d: float) -> FloatArray:
-    """Rear-axle poses (..., 3) -> box-centre x, y (..., 2)."""
-    return np.stack([poses[..., 0] + d * np.cos(poses[..., 2]), poses[..., 1] + d * np.sin(poses[..., 2])], axis=-1)
-
-
 def _pad(paths: Sequence[FloatArray], length: int) -> FloatArray:
     out = np.full((len(paths), length, 2), np.nan)
     for i, p in enumerate(paths):
@@ -158,13 +154,13 @@ def from_run(run: Any, result: Any) -> Rollout:
                             np.nanmedian(np.where(a.valid[rows], a.width[rows], np.nan), axis=1)]) \
         if len(rows) else np.zeros((0, 2))
 
-    plans_xy = [_centre(np.asarray(p.poses, np.float64), d)[PLAN_STRIDE - 1:: PLAN_STRIDE] for p in run.plans]
+    plans_xy = [shift_along_heading(p.poses, d)[PLAN_STRIDE - 1:: PLAN_STRIDE] for p in run.plans]
     length = max((len(p) for p in plans_xy), default=0)
     cands: list[list[FloatArray]] = []
     for p in run.plans:
         c = p.candidates
         c = np.zeros((0, 0, 3)) if c is None else np.asarray(c, np.float64)[:MAX_CANDIDATES]
-        cands.append([_centre(ci, d)[PLAN_STRIDE - 1:: PLAN_STRIDE] for ci in c])
+        cands.append([shift_along_heading(ci, d)[PLAN_STRIDE - 1:: PLAN_STRIDE] for ci in c])
         length = max([length, *(len(ci) for ci in cands[-1])])
     width = max((len(c) for c in cands), default=0)
     plans = _pad(plans_xy, length)

@@ -14,19 +14,14 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.patches import Polygon as MplPolygon
-from numpy.typing import NDArray
 
-from diffplan.geometry import box_corners
+from diffplan.geometry import box_corners, shift_along_heading
 from diffplan.planning.interface import Trajectory
 from diffplan.scenario.datatypes import AgentType
 from diffplan.sim.datatypes import SimulationLog
 from diffplan.viz.bev import AGENT_COLORS, EGO_COLOR, draw_map, draw_scale_bar
 
 PLAN_COLOR = "#1f77b4"
-
-
-def _centre(poses: NDArray[np.float64], d: float) -> NDArray[np.float64]:
-    return np.stack([poses[..., 0] + d * np.cos(poses[..., 2]), poses[..., 1] + d * np.sin(poses[..., 2])], -1)
 
 
 def _draw_plan(ax: Axes, traj: Trajectory, d: float) -> None:
@@ -36,10 +31,10 @@ def _draw_plan(ax: Axes, traj: Trajectory, d: float) -> None:
             ax.plot(xy[:, 0], xy[:, 1], color=AGENT_COLORS.get(AgentType(int(t)), "#7f7f7f"), lw=0.8, ls="--",
                     alpha=0.8, zorder=3)
     if traj.candidates is not None:
-        for i, c in enumerate(_centre(np.asarray(traj.candidates), d)):
+        for i, c in enumerate(shift_along_heading(np.asarray(traj.candidates), d)):
             ax.plot(c[:, 0], c[:, 1], color=PLAN_COLOR, lw=0.7, alpha=0.35, zorder=3,
                     label="candidates" if i == 0 else None)
-    p = _centre(np.asarray(traj.poses), d)
+    p = shift_along_heading(np.asarray(traj.poses), d)
     ax.plot(p[:, 0], p[:, 1], color=PLAN_COLOR, lw=2.0, zorder=5, label="plan")
 
 
