@@ -20,7 +20,14 @@ from diffplan.cli import main
 from diffplan.errors import DataError
 from diffplan.evaluation import rollout
 from diffplan.evaluation.planners import PlannerSpec
-from diffplan.evaluation.rollout import MAX_CANDIDATES, MAX_PREDICTED, PLAN_STRIDE, PREDICTION_STRIDE, from_run
+from diffplan.evaluation.rollout import (
+    CANDIDATE_STRIDE,
+    MAX_CANDIDATES,
+    MAX_PREDICTED,
+    PLAN_STRIDE,
+    PREDICTION_STRIDE,
+    from_run,
+)
 from diffplan.evaluation.runner import evaluate, evaluate_scenario
 from diffplan.sim.simulator import SimConfig
 from tests.scenes import road_scenario
@@ -58,7 +65,7 @@ def test_the_record_is_the_runs_log_plans_and_candidates(pdm_run: tuple) -> None
     # PDM-Closed's proposals, best first, at most MAX_CANDIDATES
     c = run.plans[10].candidates
     assert c is not None and rec.candidates.shape[1] == min(len(c), MAX_CANDIDATES)
-    first = c[0, PLAN_STRIDE - 1:: PLAN_STRIDE]
+    first = c[0, CANDIDATE_STRIDE - 1:: CANDIDATE_STRIDE]
     np.testing.assert_allclose(rec.candidates[10, 0, : len(first), 0], first[:, 0] + d * np.cos(first[:, 2]))
 
 
@@ -82,7 +89,8 @@ def test_round_trip_keeps_everything_to_the_centimetre(pdm_run: tuple, tmp_path:
     for name in ("times", "ego", "expert", "agents", "plans", "candidates", "agent_size", "predictions"):
         a, b = getattr(rec, name), getattr(back, name)
         assert a.shape == b.shape, name
-        np.testing.assert_allclose(b, a, atol=0.006, err_msg=name)  # rounded to 0.01 m (angles 0.001 rad)
+        coarse = name in ("candidates", "predictions")  # rounded to 0.1 m; the rest to 0.01 m, angles 0.001 rad
+        np.testing.assert_allclose(b, a, atol=0.051 if coarse else 0.006, err_msg=name)
         assert (np.isnan(a) == np.isnan(b)).all(), name
     assert back.agent_ids == rec.agent_ids and (back.agent_types == rec.agent_types).all()
     assert (back.lights == rec.lights).all() and back.lights.shape == rec.lights.shape

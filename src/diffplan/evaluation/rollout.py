@@ -8,8 +8,9 @@ the traffic-light states, and the map around the path (lane centrelines and boun
 area, crosswalks, the route). Everything is in world metres, box centres, headings in radians.
 
 The file is gzip-compressed JSON (no pickle, nothing executed on reading); positions are rounded
-to the centimetre, which is finer than any box or lane drawn. Reading checks every field's type
-and shape and raises ``DataError`` naming the file, the field and the value.
+to the centimetre (candidates and predictions to 10 cm), finer than any box or lane drawn.
+Reading checks every field's type and shape and raises ``DataError`` naming the file, the field
+and the value.
 """
 
 from __future__ import annotations
@@ -36,8 +37,10 @@ from diffplan.scenario.datatypes import AgentType, LightState
 FORMAT = "diffplan.rollout/1"
 #: map pieces and agents are kept within this distance (m) of the ego's driven path or the expert's
 MARGIN_M = 60.0
-#: every PLAN_STRIDE-th point of a plan or candidate is kept (0.4 s apart at 0.1 s)
+#: every PLAN_STRIDE-th point of a plan is kept (0.4 s apart at 0.1 s), every CANDIDATE_STRIDE-th
+#: of a candidate (0.8 s; candidates are most of a record, and drawn thin)
 PLAN_STRIDE = 4
+CANDIDATE_STRIDE = 8
 #: at most this many candidates per step are kept (best first)
 MAX_CANDIDATES = 8
 #: the predicted futures of at most this many agents per step (the model's nearest), every
@@ -70,7 +73,7 @@ class Rollout:
     width); expert (T, 2) the logged ego's box centre (NaN where not logged); agents (N, T, 3)
     box-centre x, y, heading (NaN where the agent is not observed), agent_ids (N,), agent_types
     (N,) ``AgentType`` values, agent_size (N, 2) length, width; plans (S, P, 2) the box-centre path
-    the planner returned at step k (S = T - 1 executed steps; NaN-padded), candidates (S, C, P, 2)
+    the planner returned at step k (S = T - 1 executed steps; NaN-padded), candidates (S, C, P', 2)
     its alternatives, best first (NaN-padded; C = 0 for a planner that shows none); predictions
     (S, A, Q, 2) the agents' futures the planner predicted at step k (box centres, NaN-padded; A = 0
     for a planner that predicts none) and prediction_types (S, A) their ``AgentType`` (-1: padding);
@@ -155,15 +158,13 @@ def from_run(run: Any, result: Any) -> Rollout:
         if len(rows) else np.zeros((0, 2))
 
     plans_xy = [shift_along_heading(p.poses, d)[PLAN_STRIDE - 1:: PLAN_STRIDE] for p in run.plans]
-    length = max((len(p) for p in plans_xy), default=0)
+    plans = _pad(plans_xy, max((len(p) for p in plans_xy), default=0))
     cands: list[list[FloatArray]] = []
     for p in run.plans:
-        c = p.candidates
-        c = np.zeros((0, 0, 3)) if c is None else np.asarray(c, np.float64)[:MAX_CANDIDATES]
-        cands.append([shift_along_heading(ci, d)[PLAN_STRIDE - 1:: PLAN_STRIDE] for ci in c])
-        length = max([length, *(len(ci) for ci in cands[-1])])
+        c = np.zeros((0, 0, 3)) if p.candidates is None else np.asarray(p.candidates, np.float64)[:MAX_CANDIDATES]
+        cands.append([shift_along_heading(ci, d)[CANDIDATE_STRIDE - 1:: CANDIDATE_STRIDE] for ci in c])
     width = max((len(c) for c in cands), default=0)
-    plans = _pad(plans_xy, length)
+    length = max((len(ci) for c in cands for ci in c), default=0)
     candidates = np.full((len(cands), width, length, 2), np.nan)
     for k, c in enumerate(cands):
         if c:
@@ -242,7 +243,7 @@ def as_dict(r: Rollout) -> dict[str, Any]:
         "times": _encode(r.times, 3), "ego": _encode(r.ego, 3), "ego_size": [round(v, 3) for v in r.ego_size],
         "expert": _encode(r.expert, 2), "agent_ids": list(r.agent_ids), "agent_types": r.agent_types.tolist(),
         "agent_size": _encode(r.agent_size, 2), "agents": _encode(r.agents, 3), "plans": _encode(r.plans, 2),
-        "candidates": _encode(r.candidates, 2), "predictions": _encode(r.predictions, 2),
+        "candidates": _encode(r.candidates, 1), "predictions": _encode(r.predictions, 1),
         "prediction_types": r.prediction_types.tolist(), "lights": r.lights.tolist(),
         "map": {k: [_encode(p, 2) for p in getattr(m, k)] for k in MapLayer.__dataclass_fields__},
     }
@@ -355,10 +356,10 @@ def _parse(path: Path, data: dict[str, Any]) -> Rollout:
         raise DataError(path, "agent_types", bad[0], f"not an AgentType ({sorted(known)})")
     agents = f.array("agents", f.get("agents"), (n, t, 3))
     plans = f.array("plans", f.get("plans"), (None, None, 2))
-    s, p = plans.shape[:2]
+    s = plans.shape[0]
     if s > max(t - 1, 0):
         raise DataError(path, "plans", plans.shape, f"more plans than the {t - 1} executed steps")
-    candidates = f.array("candidates", f.get("candidates"), (s, None, p, 2))
+    candidates = f.array("candidates", f.get("candidates"), (s, None, None, 2))
     predictions = f.array("predictions", f.get("predictions"), (s, None, None, 2))
     prediction_types = f.array("prediction_types", f.get("prediction_types"), (s, predictions.shape[1]), np.int64)
     bad = [int(v) for v in prediction_types.reshape(-1) if int(v) != -1 and int(v) not in known]
