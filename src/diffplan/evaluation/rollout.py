@@ -161,14 +161,14 @@ def from_run(run: Any, result: Any) -> Rollout:
     plans = _pad(plans_xy, max((len(p) for p in plans_xy), default=0))
     cands: list[list[FloatArray]] = []
     for p in run.plans:
-        c = np.zeros((0, 0, 3)) if p.candidates is None else np.asarray(p.candidates, np.float64)[:MAX_CANDIDATES]
-        cands.append([shift_along_heading(ci, d)[CANDIDATE_STRIDE - 1:: CANDIDATE_STRIDE] for ci in c])
+        step = np.zeros((0, 0, 3)) if p.candidates is None else np.asarray(p.candidates, np.float64)[:MAX_CANDIDATES]
+        cands.append([shift_along_heading(ci, d)[CANDIDATE_STRIDE - 1:: CANDIDATE_STRIDE] for ci in step])
     width = max((len(c) for c in cands), default=0)
     length = max((len(ci) for c in cands for ci in c), default=0)
     candidates = np.full((len(cands), width, length, 2), np.nan)
-    for k, c in enumerate(cands):
-        if c:
-            candidates[k, : len(c)] = _pad(c, length)
+    for k, kept in enumerate(cands):
+        if kept:
+            candidates[k, : len(kept)] = _pad(kept, length)
 
     predictions, prediction_types = _predictions(run.plans)
     layer, light_ids = _map_layer(scn, anchor)
