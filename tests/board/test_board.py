@@ -96,9 +96,12 @@ def test_bad_run_folders_name_the_file_and_field(tmp_path: Path, runs: dict[str,
         read_runs([bad])
     rec = bad / "rollouts" / f"{rollout.safe_name(s['per_scenario'][0]['id'])}.json.gz"
     (bad / "summary.json").write_text(json.dumps(_summary(runs["idm"])))
-    rec.write_bytes(b"\x1f\x8b broken")
-    with pytest.raises(DataError, match="gzip"):
-        build_board([bad], tmp_path / "board")
+    rec.write_bytes(b"\x1f\x8b broken")  # one damaged record: the board is built, without it
+    board = build_board([bad], tmp_path / "board")
+    assert board.rollouts == 2 and len(board.warnings) == 1 and "gzip" in board.warnings[0]
+    page = (board.out / "data" / "scn" / f"{rollout.safe_name(s['per_scenario'][0]['id'])}.js").read_text()
+    data = json.loads(page.removeprefix("window.BOARD_SCENARIO = ").removesuffix(";\n"))
+    assert data["rollouts"] == [] and "gzip" in data["unreadable"][0]["error"]
 
 
 def test_experiment_results_are_runs_per_cell_mode_and_seed(tmp_path: Path, runs: dict[str, Path]) -> None:
@@ -291,10 +294,14 @@ def test_hostile_text_in_a_run_file_stays_text(browser: Any, runs: dict[str, Pat
     s["per_scenario"][0]["failure"] = attack
     s["per_scenario"][0]["reasons"] = {"no_ego_at_fault_collisions": attack}
     (evil / "summary.json").write_text(json.dumps(s))
+    name = rollout.safe_name(s["per_scenario"][0]["id"])
+    (evil / "rollouts" / f"{name}.json.gz").write_bytes(b"damaged")
     out = build_board([evil], tmp_path / "board")
     _open(browser, out.out / "index.html")
     assert browser.title != "owned" and not browser.find_elements("css selector", "#scores img")
     assert attack in browser.find_element("id", "scores").text
-    _open(browser, out.out / "scenarios" / f"{rollout.safe_name(s['per_scenario'][0]['id'])}.html")
+    _open(browser, out.out / "scenarios" / f"{name}.html")
     assert browser.title != "owned" and not browser.find_elements("css selector", "img")
+    assert "its rollout record could not be read" in browser.find_element("css selector", ".unreadable").text
+    assert browser.find_elements("id", "no-rollouts")
     assert all(u.startswith("file://") for u in _requests(browser))

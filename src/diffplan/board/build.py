@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from diffplan.board.load import BoardRun, read_runs
+from diffplan.errors import DataError
 from diffplan.evaluation import rollout
 from diffplan.evaluation.stats import bootstrap_mean, paired_difference
 from diffplan.metrics import CLS_METRICS
@@ -47,6 +48,7 @@ class BoardSummary:
     scenarios: int
     rollouts: int
     pages: int
+    warnings: tuple[str, ...] = ()  # records that could not be read (left out of their pages)
 
 
 def _js(name: str, data: Any) -> str:
@@ -125,8 +127,11 @@ def _index(runs: Sequence[BoardRun], metrics: Sequence[str]) -> dict[str, Any]:
             "scenarios": sorted(scenarios.values(), key=lambda s: s["id"]), "rows": rows, "pairs": pairs}
 
 
-def _scenario_data(sid: str, runs: Sequence[BoardRun], metrics: Sequence[str]) -> tuple[dict[str, Any], int]:
-    results, records = [], []
+def _scenario_data(sid: str, runs: Sequence[BoardRun], metrics: Sequence[str],
+                   warnings: list[str]) -> tuple[dict[str, Any], int]:
+    """A scenario page's data; a record that cannot be read is left out, its error in ``warnings``
+    and on the page (the rest of the board is still built)."""
+    results, records, unreadable = [], [], []
     for k, run in enumerate(runs):
         row = next((r for r in run.rows if r.scenario_id == sid), None)
         if row is None:
@@ -134,14 +139,18 @@ def _scenario_data(sid: str, runs: Sequence[BoardRun], metrics: Sequence[str]) -
         results.append({"run": k, "score": row.score, "metrics": [row.metrics.get(m) for m in metrics],
                         "failure": row.failure, "reasons": row.reasons})
         path = run.rollout_path(sid)
-        if path is not None:
+        if path is None:
+            continue
+        try:
             rec = rollout.read(path)
             if rec.scenario_id != sid:
-                from diffplan.errors import DataError
-
                 raise DataError(path, "scenario_id", rec.scenario_id, f"the record of another scenario (not {sid})")
-            records.append({"run": k, **rollout.as_dict(rec)})
-    return {"id": sid, "results": results, "rollouts": records}, len(records)
+        except DataError as exc:
+            warnings.append(str(exc))
+            unreadable.append({"run": k, "error": str(exc)})
+            continue
+        records.append({"run": k, **rollout.as_dict(rec)})
+    return {"id": sid, "results": results, "rollouts": records, "unreadable": unreadable}, len(records)
 
 
 def build_board(inputs: Sequence[str | Path], out: str | Path) -> BoardSummary:
@@ -160,12 +169,12 @@ def build_board(inputs: Sequence[str | Path], out: str | Path) -> BoardSummary:
     if stale.is_dir():  # pages of scenarios no longer on the board would link to nothing
         shutil.rmtree(stale)
     shutil.rmtree(out / "data" / "scn", ignore_errors=True)
-    recorded = 0
+    recorded, warnings = 0, list[str]()
     for s in index["scenarios"]:
         name = rollout.safe_name(s["id"])
-        data, n = _scenario_data(s["id"], runs, metrics)
+        data, n = _scenario_data(s["id"], runs, metrics, warnings)
         recorded += n
         _write(out / "data" / "scn" / f"{name}.js", _js("BOARD_SCENARIO", data))
         _write(out / s["page"], _page(f"diffplan board: {s['id']}", 1, ["data/index.js", f"data/scn/{name}.js"],
                                       "scenario"))
-    return BoardSummary(out, len(runs), len(index["scenarios"]), recorded, 2 + len(index["scenarios"]))
+    return BoardSummary(out, len(runs), len(index["scenarios"]), recorded, 2 + len(index["scenarios"]), tuple(warnings))

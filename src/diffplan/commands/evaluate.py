@@ -71,6 +71,8 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
         from diffplan.board.build import build_board
 
         board = build_board([out], out / "board")
+        for why in board.warnings:
+            console.print(f"left out of the board: {why}", markup=False, highlight=False)
         console.print(f"board: {board.out / 'index.html'}")
     return 0
 
@@ -104,6 +106,8 @@ def board_cmd(args: argparse.Namespace) -> int:
     from diffplan.board.build import build_board
 
     board = build_board(args.runs, args.output)
+    for why in board.warnings:
+        print(f"left out of the board: {why}")
     print(f"board of {board.runs} runs on {board.scenarios} scenarios ({board.rollouts} rollouts drawn): "
           f"{board.out / 'index.html'}")
     return 0

@@ -197,6 +197,8 @@ const Board = (() => {
         reasons));
     });
     app.append(table);
+    (S.unreadable || []).forEach((u) => app.append(el("p", {cls: "unreadable",
+      text: `${IDX.runs[u.run].name}: its rollout record could not be read (${u.error})`})));
     if (!S.rollouts.length) {
       app.append(el("p", {id: "no-rollouts",
         text: "No rollout recorded for this scenario (experiment results, or an evaluation run with --no-rollouts)."}));
