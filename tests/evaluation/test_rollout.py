@@ -123,6 +123,9 @@ def _write_doc(path: Path, doc: object) -> Path:
     (lambda d: d.update(lights=[[7]] * len(d["times"])), "lights"),
     (lambda d: d.update(lights=[[0]] * len(d["times"])), "lights"),  # a light but no stop line
     (lambda d: d.update(prediction_types=[[5]] * len(d["plans"])), "prediction_types"),
+    (lambda d: d.update(semantic=[[0, 0.5, 0, 1.0, 2.0]]), "semantic"),  # a reuse interval of 0
+    (lambda d: d.update(semantic=[[4, 0.5, 3, 1.0, 2.0], [2, 0.5, 3, 1.0, 2.0]]), "semantic"),  # steps go back
+    (lambda d: d.update(semantic=[[0, None, 3, 1.0, 2.0]]), "semantic"),
     (lambda d: d.update(score="high"), "score"),
     (lambda d: d.update(scenario_id=["x"]), "scenario_id"),
 ])
@@ -221,3 +224,83 @@ def test_the_learned_planners_predictions_and_the_stop_lines_are_recorded(data_r
             if tuple(np.round(scn.map.lanes[lid].left_boundary[0, :2], 6))
             in {tuple(np.round(s[0], 6)) for s in rec.map.stop_lines}]
     assert sorted(rec.lights[k].tolist()) == sorted(want)
+
+
+@pytest.mark.parametrize("schedule", ["fixed-3", "adaptive"])
+def test_an_m3_runs_llm_updates_are_recorded_and_written_as_mcap_series(schedule: str, tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """M3 (a tiny planner with the ``small`` LLM, random weights) through ``evaluate``: one record row
+    per LLM call, at the steps where the encoder really ran (counted at the encoder itself), and
+    the ``/llm/feature`` and ``/scheduler/complexity`` series and the predictions in the MCAP file."""
+    import dataclasses
+
+    import torch
+
+    from diffplan.features.batch import FeatureConfig
+    from diffplan.model.config import preset
+    from diffplan.model.planner_model import PlannerModel
+    from diffplan.model.semantics.alignment import AlignmentHeads
+    from diffplan.model.semantics.encoder import SemanticEncoder, scene_config
+    from diffplan.model.semantics.llm import llm_preset
+    from diffplan.model.semantics.run import EncoderSpec, build_encoder, save_run
+    from diffplan.training.checkpoint import save_weights
+    from diffplan.viz.mcap_rollout import write_rollout_mcap
+
+    features = FeatureConfig(num_agents=8, num_lanes=16, num_ref_lines=3, num_crosswalks=2)
+    torch.manual_seed(0)
+    spec = EncoderSpec(llm=llm_preset("small"), scene=scene_config(features))
+    llm_run = save_run(tmp_path / "llm", build_encoder(spec), AlignmentHeads(), spec, {"note": "random weights"})
+    cfg = dataclasses.replace(preset("tiny"), dim=32, fourier_bands=8, num_modes=4, semantic_dim=128,
+                              semantic_gate=False, features=features)
+    save_weights(tmp_path / "m3" / "model.safetensors", PlannerModel(cfg).state_dict(), cfg)
+
+    steps = 20
+    calls: list[int] = []  # the simulation step at each LLM forward
+    original = SemanticEncoder.features
+
+    def counted(self: SemanticEncoder, *args: object, **kwargs: object) -> torch.Tensor:
+        calls.append(len(seen_plans))
+        return original(self, *args, **kwargs)
+
+    seen_plans: list[object] = []
+    monkeypatch.setattr(SemanticEncoder, "features", counted)
+    from diffplan.planning.learned import LearnedPlanner
+    plan = LearnedPlanner.compute_trajectory
+
+    def tracked(self: LearnedPlanner, inp: object) -> object:
+        out = plan(self, inp)  # type: ignore[arg-type]
+        seen_plans.append(out)
+        return out
+
+    monkeypatch.setattr(LearnedPlanner, "compute_trajectory", tracked)
+    records: list[rollout.Rollout] = []
+    spec_ = PlannerSpec("learned", str(tmp_path / "m3"), (("llm", str(llm_run)), ("schedule", schedule)))
+    (result,) = evaluate([road_scenario([(0, 0, 0, 8.0), (30, 0, 0, 6.0)], steps=steps + 41)], spec_,
+                         SimConfig(steps=steps), progress=False, on_rollout=records.append)
+    (rec,) = records
+    assert calls and calls[0] == 0 and rec.semantic.shape == (len(calls), len(rollout.SEMANTIC_COLUMNS))
+    assert rec.semantic[:, 0].tolist() == calls
+    if schedule == "fixed-3":
+        assert calls == list(range(0, len(rec.plans), 3))
+        assert (rec.semantic[:, 1] == 0).all() and (rec.semantic[:, 2] == 3).all()
+    else:  # the next call comes after the reuse interval the scheduler chose at the last one
+        assert (np.diff(rec.semantic[:, 0]) == rec.semantic[:-1, 2]).all()
+        assert np.isfinite(rec.semantic[:, 1]).all() and (rec.semantic[:, 1] >= 0).all()
+    assert (rec.semantic[:, 3] > 0).all() and (rec.semantic[:, 4] > 0).all()
+    back = rollout.read(rollout.write(rec, tmp_path / "rec.json.gz"))
+    np.testing.assert_allclose(back.semantic, rec.semantic, atol=5e-4)
+
+    f = read_mcap(write_rollout_mcap(back, tmp_path / "m3.mcap"))
+    feats, cplx = f.topics["/llm/feature"], f.topics["/scheduler/complexity"]
+    assert len(feats) == len(cplx) == len(calls)
+    assert [m.log_time for m in feats] == [round(rec.times[k] * 1e9) for k in calls]
+    assert [m.message["call"] for m in feats] == list(range(1, len(calls) + 1))
+    assert [m.message["iteration"] for m in feats] == calls
+    assert [m.message["reuse_frames"] for m in cplx] == rec.semantic[:, 2].tolist()
+    preds = f.topics["/planner/predictions"]
+    assert len(preds) == len(rec.plans) and preds[0].schema == "foxglove.SceneUpdate"
+    drawn = preds[-1].message.entities[0].lines
+    assert 0 < len(drawn) <= rec.predictions.shape[1]
+    first = back.predictions[-1, 0][np.isfinite(back.predictions[-1, 0]).all(axis=-1)]  # the record: 10 cm
+    assert (drawn[0].points[0].x, drawn[0].points[0].y) == pytest.approx(tuple(first[0]), abs=1e-6)
+    assert result.score == rec.score

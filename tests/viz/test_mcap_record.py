@@ -190,6 +190,8 @@ def test_an_exception_leaves_no_file_and_a_clean_close_no_temporary(tmp_path: Pa
     (lambda r: r.lights(0.0, [np.zeros((2, 2))], [7]), r"unknown light states \[7\]"),
     (lambda r: r.lights(0.0, [np.zeros((2, 2))], [0, 1]), "1 polylines but 2 states"),
     (lambda r: r.map(0.0, lanes=[], drivable=[np.zeros((2, 2))]), r"map drivable\[0\]: expected \(N >= 3, 2\)"),
+    (lambda r: r.predictions(0.0, [np.zeros((3, 2))], [0, 0]), "1 paths but 2 types"),
+    (lambda r: r.predictions(0.0, [np.full((3, 2), np.nan)], [0]), r"prediction 0 at t=0.0: points must be finite"),
     (lambda r: r.series(0.0, "/agents", {"a": 1.0}), "not be a scene topic"),
     (lambda r: (r.series(0.0, "/s", {"a": 1.0}), r.series(0.1, "/s", {"b": 1.0})), r"fields \['b'\] are not"),
 ])

@@ -4,8 +4,9 @@
 beside ``summary.json``. A record holds what a person needs to watch the run without the data
 set: the ego (box centre, heading, speed), the logged expert, the agents near the ego's path, the
 plan the planner returned at every step and the alternatives it weighed (``Trajectory.candidates``),
-the traffic-light states, and the map around the path (lane centrelines and boundaries, drivable
-area, crosswalks, the route). Everything is in world metres, box centres, headings in radians.
+the traffic-light states, the map around the path (lane centrelines and boundaries, drivable
+area, crosswalks, the route), and for a planner with an LLM (M3) every LLM feature update with the
+scheduler's complexity score. Everything is in world metres, box centres, headings in radians.
 
 The file is gzip-compressed JSON (no pickle, nothing executed on reading); positions are rounded
 to the centimetre (candidates and predictions to 10 cm), finer than any box or lane drawn.
@@ -22,7 +23,7 @@ import os
 import re
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,6 +50,8 @@ MAX_PREDICTED = 10
 PREDICTION_STRIDE = 10
 #: the largest record read back (bytes, decompressed): a 15 s run with 300 agents is about 1 MB
 MAX_BYTES = 64 * 1024 * 1024
+#: the columns of ``Rollout.semantic``
+SEMANTIC_COLUMNS = ("step", "complexity", "reuse_frames", "llm_ms", "norm")
 
 FloatArray = NDArray[np.float64]
 
@@ -77,7 +80,10 @@ class Rollout:
     its alternatives, best first (NaN-padded; C = 0 for a planner that shows none); predictions
     (S, A, Q, 2) the agents' futures the planner predicted at step k (box centres, NaN-padded; A = 0
     for a planner that predicts none) and prediction_types (S, A) their ``AgentType`` (-1: padding);
-    lights (T, L) ``LightState`` at ``map.stop_lines`` per step.
+    lights (T, L) ``LightState`` at ``map.stop_lines`` per step; semantic (U, 5) one row per LLM
+    feature update (``planning.interface.SemanticUpdate``): the step k it was made for, the
+    complexity C_t, the reuse interval K (frames), the LLM's time (ms), the feature's norm (U = 0
+    for a planner without an LLM, and in records written before the field existed).
     """
 
     scenario_id: str
@@ -101,6 +107,7 @@ class Rollout:
     prediction_types: NDArray[np.int64]
     lights: NDArray[np.int64]
     map: MapLayer
+    semantic: FloatArray = field(default_factory=lambda: np.zeros((0, len(SEMANTIC_COLUMNS))))
 
     @property
     def num_steps(self) -> int:
@@ -171,6 +178,8 @@ def from_run(run: Any, result: Any) -> Rollout:
             candidates[k, : len(kept)] = _pad(kept, length)
 
     predictions, prediction_types = _predictions(run.plans)
+    semantic = np.array([(k, u.complexity, u.reuse_frames, u.llm_ms, u.norm) for k, p in enumerate(run.plans)
+                         if (u := p.semantic) is not None], dtype=np.float64).reshape(-1, len(SEMANTIC_COLUMNS))
     layer, light_ids = _map_layer(scn, anchor)
     tl = scn.traffic_lights
     lights = np.array([[int(tl.state_at(lid, s0 + k)) for lid in light_ids] for k in range(t)],
@@ -183,7 +192,7 @@ def from_run(run: Any, result: Any) -> Rollout:
                    ego_size=(float(vehicle.length), float(vehicle.width)), expert=expert,
                    agent_ids=tuple(str(i) for i in a.ids[rows]), agent_types=types, agent_size=size,
                    agents=agents, plans=plans, candidates=candidates, predictions=predictions,
-                   prediction_types=prediction_types, lights=lights, map=layer)
+                   prediction_types=prediction_types, lights=lights, map=layer, semantic=semantic)
 
 
 def _predictions(plans: Sequence[Any]) -> tuple[FloatArray, NDArray[np.int64]]:
@@ -245,6 +254,7 @@ def as_dict(r: Rollout) -> dict[str, Any]:
         "agent_size": _encode(r.agent_size, 2), "agents": _encode(r.agents, 3), "plans": _encode(r.plans, 2),
         "candidates": _encode(r.candidates, 1), "predictions": _encode(r.predictions, 1),
         "prediction_types": r.prediction_types.tolist(), "lights": r.lights.tolist(),
+        "semantic": _encode(r.semantic, 3),
         "map": {k: [_encode(p, 2) for p in getattr(m, k)] for k in MapLayer.__dataclass_fields__},
     }
 
@@ -381,10 +391,25 @@ def _parse(path: Path, data: dict[str, Any]) -> Rollout:
         raise DataError(path, "lights", odd[0], f"not a LightState ({sorted(states)})")
     if lights.shape[1] != len(pieces["stop_lines"]):
         raise DataError(path, "lights", lights.shape, f"not one column per stop line ({len(pieces['stop_lines'])})")
+    semantic = _semantic(f, s)
     return Rollout(scenario_id=f.text("scenario_id"), scenario_type=f.text("scenario_type"), source=f.text("source"),
                    planner=f.text("planner"), mode=f.text("mode"), score=f.number("score"), failure=f.text("failure"),
                    times=times, ego=ego, ego_size=(float(size[0]), float(size[1])),
                    expert=f.array("expert", f.get("expert"), (t, 2)), agent_ids=tuple(ids), agent_types=types,
                    agent_size=f.array("agent_size", f.get("agent_size"), (n, 2)), agents=agents, plans=plans,
                    candidates=candidates, predictions=predictions, prediction_types=prediction_types, lights=lights,
-                   map=MapLayer(**pieces))
+                   map=MapLayer(**pieces), semantic=semantic)
+
+
+def _semantic(f: _Fields, steps: int) -> FloatArray:
+    """The LLM updates (absent in records of planners without an LLM written before the field)."""
+    value = f.data.get("semantic", [])
+    a = f.array("semantic", value, (None, len(SEMANTIC_COLUMNS)))
+    if not np.isfinite(a).all():
+        raise DataError(f.path, "semantic", _short(value), "not finite numbers")
+    k = a[:, 0]
+    if ((k != np.round(k)) | (k < 0) | (k >= steps)).any() or (np.diff(k) <= 0).any():
+        raise DataError(f.path, "semantic", _short(value), f"steps are not increasing integers below {steps}")
+    if (a[:, 2] < 1).any() or (a[:, 2] != np.round(a[:, 2])).any():
+        raise DataError(f.path, "semantic", _short(value), "reuse_frames are not integers >= 1")
+    return a

@@ -64,6 +64,19 @@ class AgentPredictions:
     dt: float = DT
 
 
+@dataclass(frozen=True)
+class SemanticUpdate:
+    """The LLM feature update a planner made for this step (M3: the LLM ran; a step that reuses the
+    last feature has none): the scheduler's complexity C_t (0 for a fixed schedule, as the LLM node
+    publishes it), the reuse interval K it chose (frames), the LLM's time (ms) and the L2 norm of
+    the new feature. Recorded and plotted only."""
+
+    complexity: float
+    reuse_frames: int
+    llm_ms: float
+    norm: float
+
+
 @dataclass(frozen=True, eq=False)
 class Trajectory:
     """Planned rear-axle poses (K, 3) = (x, y, heading) in the world frame at t = dt, 2 dt, ... K dt
@@ -72,7 +85,8 @@ class Trajectory:
     planner starts on the route centreline) gives it, so the tracker sees the lateral offset.
     ``candidates`` (C, K', 3): world rear-axle poses of the alternatives the planner weighed this
     step, best first (the learned planner's top queries, PDM-Closed's proposals); ``predictions``
-    the agents' futures the planner predicted. Both are only recorded and drawn, never driven."""
+    the agents' futures the planner predicted; ``semantic`` the LLM feature update made for this
+    step. These are only recorded and drawn, never driven."""
 
     poses: NDArray[np.float64]
     speeds: NDArray[np.float64] | None = None
@@ -80,6 +94,7 @@ class Trajectory:
     start_pose: NDArray[np.float64] | None = None
     candidates: NDArray[np.float64] | None = None
     predictions: AgentPredictions | None = None
+    semantic: SemanticUpdate | None = None
 
     def validate(self) -> Trajectory:
         p = np.asarray(self.poses)

@@ -38,6 +38,7 @@ one). A planner trained without semantics (``semantic_dim`` = 0) ignores remote 
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -54,11 +55,18 @@ from diffplan.model.config import PLAN_HEADINGS, PlannerModelConfig
 from diffplan.model.optimizer.from_batch import BatchRefiner, RefineStats
 from diffplan.model.optimizer.residuals import SPEED_FORMS
 from diffplan.model.planner_model import PlannerModel, PlannerOutput, sanitize_batch
-from diffplan.planning.interface import AgentPredictions, Planner, PlannerInitialization, PlannerInput, Trajectory
+from diffplan.planning.interface import (
+    AgentPredictions,
+    Planner,
+    PlannerInitialization,
+    PlannerInput,
+    SemanticUpdate,
+    Trajectory,
+)
 from diffplan.sim.datatypes import VehicleParameters
 
 if TYPE_CHECKING:
-    from diffplan.model.semantics.scheduler import ScheduledSemantics
+    from diffplan.model.semantics.scheduler import ScheduledSemantics, StepRecord
     from diffplan.planning.post_pdm import PDMPostProcessor, PostStep
 
 POST_CHOICES = ("none", "pdm")  #: values of the ``post`` option
@@ -111,6 +119,15 @@ def motion_headings(traj: NDArray[np.floating], blend: tuple[float, float] = MOT
     turn = wrap_angle(np.arctan2(d[..., 1], d[..., 0]) - t[..., 2])
     t[..., 2] = wrap_angle(t[..., 2] + weight * turn)
     return t
+
+
+def _semantic_update(record: StepRecord, feature: torch.Tensor) -> SemanticUpdate | None:
+    """The step's LLM update (None when the scheduler reused the last feature)."""
+    if not record.called:
+        return None
+    complexity = record.complexity if math.isfinite(record.complexity) else 0.0  # fixed schedules: 0, as in SIL
+    return SemanticUpdate(complexity=float(complexity), reuse_frames=int(record.reuse), llm_ms=float(record.llm_ms),
+                          norm=float(torch.linalg.vector_norm(feature.detach().float()).item()))
 
 
 def _option(options: dict[str, Any], key: str, kind: type, default: Any) -> Any:
@@ -258,7 +275,7 @@ class LearnedPlanner(Planner):
         e = inp.ego_now
         centre = e.center(self._init.vehicle)[0]
         origin = np.array([centre[0], centre[1], float(e.heading[0])])
-        semantic = None
+        semantic, update = None, None
         if self._remote:
             semantic = self._remote_feature
         elif self.semantic is not None:
@@ -266,6 +283,7 @@ class LearnedPlanner(Planner):
 
             ctx = StepContext(inp.iteration, feats, batch, self._init.map, self._init.route, origin, inp.traffic_lights)
             semantic = self.semantic.step(ctx)[:, None]  # (1, 1, D): one semantic token
+            update = _semantic_update(self.semantic.records[-1], semantic)
         t2 = time.perf_counter()
         with torch.inference_mode():
             out = self.model(batch, semantic)
@@ -282,9 +300,9 @@ class LearnedPlanner(Planner):
         if self._post_pdm is not None:
             chosen = self._post_process(inp, out, refined, origin)
             if chosen is not None:
-                return replace(chosen, candidates=candidates, predictions=predictions)
+                return replace(chosen, candidates=candidates, predictions=predictions, semantic=update)
         poses, speeds = subject_to_world(self._headed(plan[0].cpu().numpy()), origin, self._init.vehicle)
-        return Trajectory(poses=poses, speeds=speeds, candidates=candidates, predictions=predictions)
+        return Trajectory(poses=poses, speeds=speeds, candidates=candidates, predictions=predictions, semantic=update)
 
     @staticmethod
     def _predictions(out: PlannerOutput, batch: PlanningBatch, origin: NDArray[np.float64]) -> AgentPredictions:

@@ -22,6 +22,8 @@ topic                         schema                        what
 ``/ego/box``                  foxglove.SceneUpdate          the ego box (a cube)
 ``/ego/state``                diffplan.ego.state (JSON)     speed, acceleration, yaw rate, ...
 ``/planner/plan``             foxglove.SceneUpdate          the plan and its candidates (lines)
+``/planner/predictions``      foxglove.SceneUpdate          the agents' futures the planner
+                                                            predicted (lines, by agent type)
 ``/agents``                   foxglove.SceneUpdate          one cube per agent, entity id = its id
 ``/traffic_lights``           foxglove.SceneUpdate          lit lanes, coloured by state
 any other (``series``)        diffplan.<topic> (JSON)       numbers for the Plot panel
@@ -81,9 +83,10 @@ TOPIC_TF = "/tf"
 TOPIC_EGO_BOX = "/ego/box"
 TOPIC_EGO_STATE = "/ego/state"
 TOPIC_PLAN = "/planner/plan"
+TOPIC_PREDICTIONS = "/planner/predictions"
 TOPIC_AGENTS = "/agents"
 TOPIC_LIGHTS = "/traffic_lights"
-#: the SIL's LLM-node and scheduler series (see ``diffplan.deploy.record``)
+#: the LLM-feature and scheduler series (SIL: ``diffplan.deploy.record``; evaluation: ``mcap_rollout``)
 TOPIC_LLM_FEATURE = "/llm/feature"
 TOPIC_COMPLEXITY = "/scheduler/complexity"
 
@@ -115,7 +118,7 @@ CANDIDATE_COLOUR = _rgba("#17becf", 0.5)
 MAP_STYLE = {"drivable": (_rgba("#5a5a5a", 0.8), 0.15, 0.00), "boundaries": (_rgba("#b0b0b0", 0.9), 0.08, 0.01),
              "lanes": (_rgba("#e0e0e0", 0.5), 0.05, 0.02), "crosswalks": (_rgba("#f0f0f0", 0.9), 0.2, 0.02),
              "route": (_rgba("#55a868", 0.45), 1.0, 0.03)}
-PLAN_THICKNESS, CANDIDATE_THICKNESS = 0.35, 0.1  #: m
+PLAN_THICKNESS, CANDIDATE_THICKNESS, PREDICTION_THICKNESS = 0.35, 0.1, 0.12  #: m
 LIGHT_THICKNESS = 0.4  #: m
 
 
@@ -293,6 +296,20 @@ class McapRecorder:
         # always sent, also empty, so that a plan without candidates clears the previous ones
         entities.append(self._entity(t, "candidates", lines=lines))
         self._scene(TOPIC_PLAN, t, entities)
+
+    def predictions(self, t: float, futures: Sequence[ArrayLike], types: ArrayLike) -> None:
+        """The agents' futures the planner predicted at ``t`` on ``/planner/predictions``: one (Q, 2)
+        world path per agent (box centres), ``types`` (A,) their AgentType codes, drawn in the agent
+        colours. Each call replaces the previous predictions (an empty one clears them)."""
+        kinds = np.asarray(types).reshape(-1)
+        if len(kinds) != len(futures):
+            raise ValueError(f"predictions at t={t}: {len(futures)} paths but {len(kinds)} types")
+        lines = []
+        for i, (path, code) in enumerate(zip(futures, kinds, strict=True)):
+            kind = AgentType(int(code)) if int(code) in set(AgentType) else AgentType.STATIC
+            lines.append(_line(_polyline(f"prediction {i} at t={t}", path), AGENT_COLOURS[kind],
+                               PREDICTION_THICKNESS, 0.04))
+        self._scene(TOPIC_PREDICTIONS, t, [self._entity(t, "predictions", lines=lines)])
 
     def agents(self, t: float, ids: Sequence[str] | ArrayLike, types: ArrayLike, x: ArrayLike, y: ArrayLike,
                heading: ArrayLike, length: ArrayLike, width: ArrayLike) -> None:

@@ -3,9 +3,13 @@
 ``diffplan evaluate … --mcap DIR`` writes one file per scenario with ``McapRecorder``'s topics:
 the map once at t = 0, then per simulated step (k · 0.1 s) the ego (box centre), the agents seen
 at that step, the traffic lights (on their stop lines) and the plan with its candidates (every
-executed step, so one plan fewer than steps), and the ``/ego/state`` time series. The agents'
-predicted futures of the record are not written (``McapRecorder`` has no topic for them). The record keeps every
-``PLAN_STRIDE``-th plan point (0.4 s apart), so the plans drawn are those points.
+executed step, so one plan fewer than steps) with the agents' futures the planner predicted
+(``/planner/predictions``, at the record's 1 s spacing), and the ``/ego/state`` time series. For a
+planner with an LLM (M3) every LLM feature update is a ``/llm/feature`` message (``call`` = the
+n-th update, ``iteration``, ``norm``, ``age_s`` = 0: in the evaluation the feature is made inside
+the step it serves, ``llm_ms``) and a ``/scheduler/complexity`` message (``complexity`` C_t, 0 for
+a fixed schedule, ``reuse_frames``, ``reuse_s``), the same fields as the SIL's recording. The record
+keeps every ``PLAN_STRIDE``-th plan point (0.4 s apart), so the plans drawn are those points.
 """
 
 from __future__ import annotations
@@ -16,7 +20,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffplan.evaluation.rollout import Rollout
-from diffplan.viz.mcap_record import McapRecorder
+from diffplan.scenario.datatypes import DT
+from diffplan.viz.mcap_record import TOPIC_COMPLEXITY, TOPIC_LLM_FEATURE, McapRecorder
 
 
 def _finite_prefix(points: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -53,4 +58,14 @@ def write_rollout_mcap(record: Rollout, path: str | Path) -> Path:
                     kept = [c for c in (_finite_prefix(c) for c in record.candidates[k]) if len(c) >= 2]
                     n = min((len(c) for c in kept), default=0)
                     rec.plan(t, plan, np.stack([c[:n] for c in kept]) if kept else None)
+                if record.predictions.shape[1]:  # a planner that predicts: every step, so none go stale
+                    futures = [_finite_prefix(q) for q in record.predictions[k]]
+                    drawn = [i for i, q in enumerate(futures) if len(q) >= 2]
+                    rec.predictions(t, [futures[i] for i in drawn], record.prediction_types[k][drawn])
+        for call, (step, complexity, reuse, llm_ms, norm) in enumerate(record.semantic, 1):
+            t = float(record.times[int(step)])
+            rec.series(t, TOPIC_LLM_FEATURE, {"call": float(call), "iteration": float(step), "norm": float(norm),
+                                              "age_s": 0.0, "llm_ms": float(llm_ms)})
+            rec.series(t, TOPIC_COMPLEXITY, {"complexity": float(complexity), "reuse_frames": float(reuse),
+                                             "reuse_s": float(reuse) * DT})
     return Path(path)
