@@ -133,7 +133,7 @@ def llm_times(llm_stats: Sequence[Mapping[str, Any]]) -> dict[tuple[int, int], f
 def episode_series(episode: int, last_iteration: int, plans: Sequence[HeardPlan], features: Sequence[HeardFeature],
                    llm_ms: Mapping[tuple[int, int], float]) -> list[tuple[float, str, dict[str, float]]]:
     """The time series of one episode (see the module docstring), iterations 0..``last_iteration``."""
-    from diffplan.viz.mcap_record import TOPIC_COMPLEXITY, TOPIC_LLM_FEATURE
+    from diffplan.viz.mcap_record import llm_update_series
 
     out: list[tuple[float, str, dict[str, float]]] = [
         (p.iteration * DT, TOPIC_TIMING, {"compute_ms": p.compute_s * 1e3, "age_s": p.age_s})
@@ -141,10 +141,9 @@ def episode_series(episode: int, last_iteration: int, plans: Sequence[HeardPlan]
     mine = [f for f in features if f.episode == episode and f.iteration <= last_iteration]
     for call, f in enumerate(mine, 1):
         t = f.iteration * DT
-        out.append((t, TOPIC_LLM_FEATURE, {"call": float(call), "iteration": float(f.iteration), "norm": f.norm,
-                                           "age_s": f.age_s, "llm_ms": llm_ms.get((episode, f.iteration), math.nan)}))
-        out.append((t, TOPIC_COMPLEXITY, {"complexity": f.complexity, "reuse_frames": float(f.reuse_frames),
-                                          "reuse_s": f.reuse_frames * DT}))
+        out.extend((t, topic, values) for topic, values in llm_update_series(
+            call, f.iteration, f.norm, f.age_s, llm_ms.get((episode, f.iteration), math.nan), f.complexity,
+            f.reuse_frames))
     return out
 
 

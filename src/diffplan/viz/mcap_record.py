@@ -69,7 +69,7 @@ from foxglove.messages import (
 )
 from numpy.typing import ArrayLike, NDArray
 
-from diffplan.scenario.datatypes import AgentType, LightState
+from diffplan.scenario.datatypes import DT, AgentType, LightState
 from diffplan.viz.bev import AGENT_COLORS, EGO_COLOR, LIGHT_COLORS
 
 if TYPE_CHECKING:
@@ -383,6 +383,16 @@ class McapRecorder:
 # ---------------------------------------------------------------------- a whole closed-loop run
 #: a plan for :func:`record_log`: (time s, poses (K, 2 or 3), candidates (C, K', 2 or 3) or None)
 PlanRecord = tuple[float, ArrayLike, ArrayLike | None]
+def llm_update_series(call: int, iteration: int, norm: float, age_s: float, llm_ms: float, complexity: float,
+                      reuse_frames: int) -> tuple[tuple[str, dict[str, float]], tuple[str, dict[str, float]]]:
+    """The ``/llm/feature`` and ``/scheduler/complexity`` messages of one LLM feature update (the
+    episode's ``call``-th, made for step ``iteration``), as the SIL and the evaluation record them."""
+    return ((TOPIC_LLM_FEATURE, {"call": float(call), "iteration": float(iteration), "norm": float(norm),
+                                 "age_s": float(age_s), "llm_ms": float(llm_ms)}),
+            (TOPIC_COMPLEXITY, {"complexity": float(complexity), "reuse_frames": float(reuse_frames),
+                                "reuse_s": float(reuse_frames) * DT}))
+
+
 #: a series message for :func:`record_log`: (time s, topic, values)
 SeriesRecord = tuple[float, str, Mapping[str, float]]
 

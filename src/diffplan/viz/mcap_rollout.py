@@ -20,8 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from diffplan.evaluation.rollout import Rollout
-from diffplan.scenario.datatypes import DT
-from diffplan.viz.mcap_record import TOPIC_COMPLEXITY, TOPIC_LLM_FEATURE, McapRecorder
+from diffplan.viz.mcap_record import McapRecorder, llm_update_series
 
 
 def _finite_prefix(points: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -64,8 +63,6 @@ def write_rollout_mcap(record: Rollout, path: str | Path) -> Path:
                     rec.predictions(t, [futures[i] for i in drawn], record.prediction_types[k][drawn])
         for call, (step, complexity, reuse, llm_ms, norm) in enumerate(record.semantic, 1):
             t = float(record.times[int(step)])
-            rec.series(t, TOPIC_LLM_FEATURE, {"call": float(call), "iteration": float(step), "norm": float(norm),
-                                              "age_s": 0.0, "llm_ms": float(llm_ms)})
-            rec.series(t, TOPIC_COMPLEXITY, {"complexity": float(complexity), "reuse_frames": float(reuse),
-                                             "reuse_s": float(reuse) * DT})
+            for topic, values in llm_update_series(call, int(step), norm, 0.0, llm_ms, complexity, int(reuse)):
+                rec.series(t, topic, values)
     return Path(path)
