@@ -1,5 +1,6 @@
-"""The six tables' cells: every variant of each paper table, the M0..M3 ladder's switches, the
-cells tables share, and the paper's numbers as SPEC §12 and the paper's tables give them."""
+"""The tables' cells: every variant of each paper table (and of our generalisation table), the
+M0..M3 ladder's switches, the cells tables share, and the paper's numbers as SPEC §12 and the
+paper's tables give them."""
 
 from __future__ import annotations
 
@@ -32,7 +33,7 @@ def by_variant(cells: list[Cell], seed: int | None = 0) -> dict[str, Cell]:
 
 
 def test_every_table_has_the_papers_rows_in_order() -> None:
-    assert set(TABLES) == {"baselines", *PAPER_ROWS}
+    assert set(TABLES) == {"baselines", "generalization", *PAPER_ROWS}
     for name, paper in PAPER_ROWS.items():
         assert [r.variant for r in TABLES[name].rows] == paper + OURS.get(name, [])
         rows = [r.variant for r in TABLES[name].rows if not r.absent]
@@ -153,3 +154,20 @@ def test_profiles_and_bad_requests() -> None:
         Cell("t", "v", 0, "idm", ("reactive",))
     with pytest.raises(DiffplanError, match="does not run"):
         table_cells("residuals", 1)[0].spec("nonreactive")
+
+
+def test_the_generalization_rows_are_m1_on_one_source_group_each() -> None:
+    """Each trained row is M1 with only its group's samples (``train_sources``); the row on every
+    source is M1 itself (the same computation as the components table's), PDM-Closed the rule row."""
+    cells = table_cells("generalization", 2)
+    assert [(c.variant, c.seed) for c in cells] == [*((v, s) for v in ("all", "urban", "motorway", "ego-logged",
+                                                                        "sumo") for s in (0, 1)),
+                                                    ("PDM-Closed", None)]
+    gen, comp = by_variant(cells), by_variant(table_cells("components", 1))
+    for mode in ("nonreactive", "reactive"):
+        assert gen["all"].spec(mode) == comp["M1"].spec(mode)
+        assert gen["PDM-Closed"].spec(mode)["planner"] == "pdm-closed" and gen["PDM-Closed"].seed is None
+    for group in ("urban", "motorway", "ego-logged", "sumo"):
+        train = gen[group].training_overrides()
+        assert train.pop("train_sources") == group
+        assert train == comp["M1"].training_overrides() and gen[group].data == comp["M1"].data

@@ -6,6 +6,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from diffplan.experiments.cells import TABLES, Cell, table_cells
 from diffplan.experiments.plots import write_plots
 from diffplan.experiments.runner import Outcome
@@ -71,3 +73,38 @@ def test_baselines_have_one_table_per_mode_and_runtime_tables_have_ms(tmp_path: 
     aug = table_cells("augmentation", 1)
     pngs = write_plots(TABLES["augmentation"], outcomes(aug, {(c.variant, c.seed): 60.0 for c in aug}), tmp_path)
     assert [p.name for p in pngs] == ["augmentation_score_vs_radius.png"] and pngs[0].stat().st_size > 1000
+
+
+def test_the_generalization_table_breaks_scores_down_by_test_group(tmp_path: Path) -> None:
+    """Hand-computed: two highD (motorway) and two SinD (urban) test scenarios, two seeds."""
+    cells = [c for c in table_cells("generalization", 2) if c.variant in ("motorway", "PDM-Closed")]
+    sources = {"a": "commonroad-highd", "b": "commonroad-highd", "c": "commonroad-sind", "d": "commonroad-sind"}
+    scores = {("motorway", 0): {"a": 1.0, "b": 0.8, "c": 0.2, "d": 0.4},
+              ("motorway", 1): {"a": 0.9, "b": 0.7, "c": 0.3, "d": 0.1},
+              ("PDM-Closed", None): {"a": 0.5, "b": 0.5, "c": 1.0, "d": 1.0}}
+    outs = []
+    for c in cells:
+        for m in c.modes:
+            per = scores[(c.variant, c.seed)]
+            s = summary(100 * sum(per.values()) / 4) | {"scenario_scores": per, "scenario_sources": sources}
+            outs.append(Outcome(c, m, f"{c.variant}{c.seed}{m}", s, {"train_samples": 100}, False))
+    md = write_table(TABLES["generalization"], outs, tmp_path, {"profile": "full", "seeds": 2, "machine": MACHINE})
+    text = md.read_text()
+    nr = text[text.index("non-reactive (CLS-NR)"):text.index("reactive (CLS-R)")]
+    header = next(ln for ln in nr.splitlines() if ln.startswith("| Trained on"))
+    assert [h.strip() for h in header.split("|")[1:-1]] == ["Trained on", "Description", "test: urban (2)",
+                                                           "test: motorway (2)", "all (4)", "train samples", "seeds"]
+    row = next(ln for ln in nr.splitlines() if ln.startswith("| motorway"))
+    cols = [c.strip() for c in row.split("|")[1:-1]]
+    # urban per seed: (0.2 + 0.4) / 2 = 30, (0.3 + 0.1) / 2 = 20; motorway 90, 80; all 60, 50. The
+    # interval over two scenarios' seed means (urban 0.25, 0.25; motorway 0.95, 0.75) spans them
+    assert cols[2:4] == ["25.00 ± 7.07 [25.00, 25.00]", "85.00 ± 7.07 [75.00, 95.00]"]
+    assert cols[4].startswith("55.00 ± 7.07 [25.00, ")  # 4 scenario means 0.95, 0.75, 0.25, 0.25
+    pdm = [c.strip() for c in next(ln for ln in nr.splitlines() if ln.startswith("| PDM-Closed")).split("|")[1:-1]]
+    assert pdm[2:4] == ["100.00 [100.00, 100.00]", "50.00 [50.00, 50.00]"] and pdm[-1] == "-"
+    data = json.loads((tmp_path / "generalization.json").read_text())
+    mw = next(r for r in data["rows"] if r["variant"] == "motorway" and r["mode"] == "reactive")
+    assert mw["test_groups"]["motorway"]["per_seed"] == pytest.approx([90.0, 80.0])
+    assert mw["test_groups"]["urban"]["scenarios"] == 2
+    (png,) = write_plots(TABLES["generalization"], outs, tmp_path)
+    assert png.name == "generalization_heatmap.png" and png.stat().st_size > 10_000

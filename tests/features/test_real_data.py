@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from diffplan.errors import DataError
 from diffplan.features.builder import features_from_scenario, features_from_sim
 from diffplan.features.dataset import CachedDataset, build_dataset
 from diffplan.geometry import to_local, wrap_angle
@@ -104,3 +105,27 @@ def test_real_cache_build_and_split(data_root: Path, tmp_path: Path) -> None:
     val = CachedDataset(tmp_path / "ds", "val")
     assert len(val) == sum(s["recording"] == "scene-0103" for s in index) > 0
     assert {s["recording"] for s in CachedDataset(tmp_path / "ds", "train").samples}.isdisjoint({"scene-0103"})
+
+
+def test_a_cache_read_by_source_or_group(data_root: Path, tmp_path: Path) -> None:
+    """``sources`` keeps one source's (or group's) samples of a split, in the split's order, with
+    their positions in the whole split; a name that is neither, or one that keeps nothing, is a
+    clear error naming it."""
+    paths = [data_root / "av2/forecasting_0a1e6f0a", data_root / NUSCENES,
+             data_root / "nuscenes-mini/sd_nuscenes_v1.0-mini_scene-0103.pkl"]
+    build_dataset(paths, tmp_path / "ds", augment="none")
+    whole = CachedDataset(tmp_path / "ds", "train")
+    assert {s["source"] for s in whole.samples} == {"av2-forecasting", "nuscenes"}
+    nus = CachedDataset(tmp_path / "ds", "train", sources=["nuscenes"])
+    expected = [i for i, s in enumerate(whole.samples) if s["source"] == "nuscenes"]
+    assert 0 < len(nus) == len(expected) < len(whole) and nus.split_size == len(whole)
+    assert nus.positions.tolist() == expected and nus.sources == {"nuscenes"}
+    for i in (0, len(nus) - 1):
+        a, b = nus[i], whole[expected[i]]
+        assert a.ego_state.tobytes() == b.ego_state.tobytes() and a.ego_future.tobytes() == b.ego_future.tobytes()
+    group = CachedDataset(tmp_path / "ds", "train", sources=["ego-logged"])  # both sources are ego logs
+    assert len(group) == len(whole) and group.positions.tolist() == list(range(len(whole)))
+    with pytest.raises(DataError, match=r"'highway'.*neither a source group.*av2-forecasting, nuscenes"):
+        CachedDataset(tmp_path / "ds", "train", sources=["highway"])
+    with pytest.raises(DataError, match="selects none of the data's sources"):
+        CachedDataset(tmp_path / "ds", "train", sources=["motorway"])

@@ -714,3 +714,17 @@ def test_init_from_starts_m2_from_a_trained_m1_and_refuses_another_network(cache
     with pytest.raises(CheckpointError, match=r"not the same network.*of another shape"):
         train("tiny", cache, tmp_path / "wide", {**overrides, "dim": 48, "init_from": str(tmp_path / "m1")},
               progress=False)
+
+
+def test_train_sources_selects_the_caches_samples_and_a_bad_name_is_one_clear_error(
+        cache: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["train", "--data", str(cache), "--no-progress", "--max-steps", "1", "--batch-size", "8",
+            "--set", "dim=32", "--set", "fourier_bands=8", "--set", "num_modes=4"]
+    assert main([*args, "-o", str(tmp_path / "bad"), "--set", "train_sources=motorway"]) == 2
+    err = capsys.readouterr().err
+    assert "sources" in err and "motorway" in err and "selects none of the data's sources (sumo)" in err
+    assert "Traceback" not in err
+    assert main([*args, "-o", str(tmp_path / "bad2"), "--set", "train_sources=mars"]) == 2
+    assert "'mars'" in capsys.readouterr().err
+    assert main([*args, "-o", str(tmp_path / "ok"), "--set", "train_sources=sumo"]) == 0  # the group of SUMO data
+    assert json.loads((tmp_path / "ok" / "config.json").read_text())["train"]["train_sources"] == "sumo"

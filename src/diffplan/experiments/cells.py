@@ -7,8 +7,9 @@ labels (``table``, ``variant``) are not part of ``Cell.spec(mode)``: two tables 
 computation (M2 and R0, M3 and the adaptive schedule, M1 and r = 50 m) share one result per mode.
 The scheduler's "interaction factor" of the paper is our ``conflicts`` factor (Eq. 7's N̄_conf).
 
-The six tables (``TABLES``) follow the paper's layout, row order and labels; ``Row.paper`` holds
-the paper's own numbers (nuPlan Hard20) for the side column. The paper's ablations are reactive
+The paper's six tables (``TABLES``, beside our generalisation table) follow the paper's layout,
+row order and labels; ``Row.paper`` holds the paper's own numbers (nuPlan Hard20) for the side
+column. The paper's ablations are reactive
 (CLS-R: its M3 row equals the reactive table's 78.29), so they run in reactive mode here too.
 
 The baselines table's learned rows are recipes of our stack (``BASELINE_RECIPES``; facts and file
@@ -17,6 +18,11 @@ post-processing (our M0 with and without ``post=pdm``), AsyncDriver-style (M3 wi
 refinement, with a fixed-interval LLM schedule), Diffusion Planner (``architecture`` diffusion),
 UrbanDriver (``architecture`` urbandriver, trained closed loop through its unroll) and ours (M3).
 Rows we do not have are ``absent``: they keep their paper numbers and their reason, and get no cell.
+
+The generalisation table is ours (no anchor reports one): M1 trained on one source group only
+(``scenario.sources.SOURCE_GROUPS``; ``train_sources``) and tested on the whole test split, whose
+scores the table breaks down by the group each test scenario comes from; M1 on every source and
+PDM-Closed are its reference rows.
 """
 
 from __future__ import annotations
@@ -236,6 +242,16 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
         Row("r=75", "Screening radius r = 75 m", _p(r=65.83)),
         Row("r=100", "Screening radius r = 100 m", _p(r=66.13)),
     ), label_header="Group: setting"),
+    # ours, not in the paper: does a planner trained on one kind of traffic drive in another?
+    TableDef("generalization", "Cross-dataset generalisation: M1 trained on one source group, tested on each",
+             MODES, "groups", (
+                 Row("all", "every source (M1)"),
+                 Row("urban", "urban intersections: SinD, TAF-BW"),
+                 Row("motorway", "motorways: highD, exiD"),
+                 Row("ego-logged", "ego-vehicle logs: nuScenes, Waymo, Argoverse 2"),
+                 Row("sumo", "SUMO traffic on real city networks"),
+                 Row("PDM-Closed", "rule-based reference (nothing trained)"),
+             ), label_header="Trained on"),
 )}
 
 #: the screening radii of the augmentation table's sweep, in row order
@@ -266,7 +282,7 @@ def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple
              augment: str = "interaction", radius: float = 50.0, refine: bool = False, categories: str = "R0",
              llm: bool = False, gate: bool = True, schedule: str = "adaptive", infer_refine: bool = False,
              post: str = "none", plantf: bool = False, diffusion: bool = False, urbandriver: bool = False,
-             llm_model: str | None = None) -> Cell:
+             llm_model: str | None = None, sources: str = "") -> Cell:
     """A learned-planner cell: the M0..M3 ladder, its ablations and the learned baselines are
     switches of this one recipe.
 
@@ -277,6 +293,7 @@ def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple
     (with its state perturbation), ``urbandriver`` UrbanDriver's (unrolled as the ``urbandriver-tiny``
     preset; no state perturbation: l5kit perturbs only its open-loop model's samples). ``llm_model``
     names a registered pretrained LLM (LoRA, ``profile.pretrained_llm``) for the semantic branch.
+    ``sources`` trains on these source groups of the dataset only ("": all, the same model as M1's).
     """
     data = DataOptions(augment=augment, radius=radius, seed=seed if augment == "random" else 0,
                        sample_every=profile.sample_every)
@@ -295,6 +312,8 @@ def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple
         train.update(URBANDRIVER_OVERRIDES, urbandriver_unroll=URBANDRIVER_TINY_UNROLL)
     if refine:
         train.update(refine=True, refine_categories=categories)
+    if sources:
+        train.update(train_sources=sources)
     options: dict[str, str] = {"refine": "true"} if infer_refine else {}
     if post != "none":
         options["post"] = post
@@ -319,7 +338,7 @@ def _row_cells(table: TableDef, row: Row, seeds: tuple[int, ...], profile: Profi
     rules = {"Log replay": "log-replay", "IDM": "idm", "PDM-Closed": "pdm-closed"}
     if row.absent:
         return []
-    if t == "baselines" and v in rules:
+    if t in ("baselines", "generalization") and v in rules:
         return [_rule(t, v, rules[v], modes)]
     out = []
     for s in seeds:
@@ -339,6 +358,8 @@ def _row_cells(table: TableDef, row: Row, seeds: tuple[int, ...], profile: Profi
             real = v.endswith(SMOLLM2)
             cell = _learned(t, v, s, profile, modes, refine=True, llm=True, schedule=v.removesuffix(SMOLLM2),
                             llm_model="smollm2" if real else None)
+        elif t == "generalization":
+            cell = _learned(t, v, s, profile, modes, sources="" if v == "all" else v)
         elif v in ("random", "interaction"):
             cell = _learned(t, v, s, profile, modes, augment=v)
         else:

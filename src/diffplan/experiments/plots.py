@@ -1,15 +1,16 @@
 """PNG plots: score vs runtime per planning step (LLM schedules, scheduler settings) and score vs
-screening radius (augmentation), ours (mean ± std over seeds) beside the paper's numbers."""
+screening radius (augmentation), ours (mean ± std over seeds) beside the paper's numbers; the
+generalisation table's training group x test group heat map (ours only: the paper has none)."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from diffplan.evaluation.stats import mean_std
 from diffplan.experiments.cells import RADII, TableDef
-from diffplan.experiments.tables import RowValues, collect
+from diffplan.experiments.tables import MODE_TITLE, RowValues, collect, group_scores, test_groups
 
 if TYPE_CHECKING:
     from diffplan.experiments.runner import Outcome
@@ -69,8 +70,46 @@ def score_vs_radius(rows: Sequence[RowValues], path: Path) -> Path:
     return path
 
 
-def write_plots(table: TableDef, outcomes: Sequence[Outcome], out: Path) -> list[Path]:
-    rows = collect(table, outcomes)
+def generalization_heatmap(rows: Sequence[RowValues], path: Path, title: str) -> Path:
+    """Training group (rows) x test group (columns): the mean score over seeds, written in each
+    cell; one panel per closed-loop mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    modes = list(dict.fromkeys(r.mode for r in rows))
+    fig, axes = plt.subplots(1, len(modes), figsize=(5.5 * len(modes), 4.2), squeeze=False)
+    for ax, mode in zip(axes[0], modes, strict=True):
+        mine = [r for r in rows if r.mode == mode and not r.absent]
+        groups = [g for g, _ in test_groups(mine)]
+        grid = np.full((len(mine), len(groups)), np.nan)
+        for i, r in enumerate(mine):
+            for j, g in enumerate(groups):
+                kept = [v for v in group_scores(r, g)[0] if v is not None]
+                if kept:
+                    grid[i, j] = float(np.mean(kept))
+        image = ax.imshow(grid, vmin=0, vmax=100, cmap="viridis", aspect="auto")
+        for (i, j), v in np.ndenumerate(grid):
+            if np.isfinite(v):
+                ax.text(j, i, f"{v:.1f}", ha="center", va="center", color="white" if v < 60 else "black", fontsize=9)
+        ax.set_xticks(range(len(groups)), groups)
+        ax.set_yticks(range(len(mine)), [r.variant for r in mine])
+        ax.set(xlabel="test scenarios from", ylabel="trained on", title=MODE_TITLE.get(mode, mode))
+        fig.colorbar(image, ax=ax, label="score")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_plots(table: TableDef, outcomes: Sequence[Outcome], out: Path,
+                absent: Mapping[str, str] | None = None) -> list[Path]:
+    rows = collect(table, outcomes, absent)
+    if table.columns == "groups":
+        return [generalization_heatmap(rows, out / f"{table.name}_heatmap.png", table.title)]
     if table.columns == "runtime":
         return [score_vs_runtime(rows, out / f"{table.name}_score_vs_runtime.png", table.title)]
     if table.name == "augmentation":

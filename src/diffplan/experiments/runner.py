@@ -221,10 +221,12 @@ def summarize(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 def outcome_summary(payload: dict[str, Any]) -> dict[str, Any]:
     """A stored result's summary plus each scenario's score in [0, 1] by id (``scenario_scores``,
-    for the tables' bootstrap interval over scenarios), read from its per-scenario results, so that
-    results stored before the interval existed get it too."""
-    return {**payload["summary"], "scenario_scores": {r["scenario_id"]: float(r["score"])
-                                                      for r in payload["results"]}}
+    for the tables' bootstrap interval over scenarios) and its source (``scenario_sources``, for
+    the generalisation table's test groups), read from its per-scenario results, so that results
+    stored before these existed get them too."""
+    results = payload["results"]
+    return {**payload["summary"], "scenario_scores": {r["scenario_id"]: float(r["score"]) for r in results},
+            "scenario_sources": {r["scenario_id"]: str(r.get("source", "")) for r in results}}
 
 
 def evaluate_one(scenario: Scenario, spec: PlannerSpec, mode: str, steps: int) -> dict[str, Any]:
@@ -384,6 +386,23 @@ class _Run:
         infos = self.pool.map(train_model, [(job,) for _, (job, _) in jobs], "training planners")
         return {k: (info, llm) for (k, (_, llm)), info in zip(jobs, infos, strict=True)}
 
+    def unavailable(self, cells: Sequence[Cell]) -> dict[str, str]:
+        """variant -> why it cannot run: the cells trained on source groups (``train_sources``) of
+        which the data holds no training sample (e.g. ``motorway`` on SUMO data alone)."""
+        from diffplan.features.dataset import open_manifest
+        from diffplan.scenario.sources import SOURCE_GROUPS, parse_names
+
+        out: dict[str, str] = {}
+        for c in cells:
+            names = parse_names(str(dict(c.train).get("train_sources", "")))
+            if not names or c.variant in out or c.data is None:
+                continue
+            train = open_manifest(self.dataset(c.data), verify=False).data.get("per_split_source", {}).get("train", {})
+            wanted = {s for n in names for s in SOURCE_GROUPS.get(n, (n,))}
+            if not any(train.get(s, 0) for s in wanted):
+                out[c.variant] = f"the data holds no training samples from {', '.join(sorted(wanted))}"
+        return out
+
     def run(self, cells: Sequence[Cell]) -> tuple[list[Outcome], int]:
         bench = self.benchmark()
         self.log(f"test split: {bench.split_note}")
@@ -479,9 +498,13 @@ def run_experiment(name: str, data: Sequence[Path | str], out: Path | str, seeds
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
     with ray_cluster(ray_address) as ray:
-        outcomes, computed = _Run(root, paths, prof, Pool(workers, ray, progress), log).run(cells)
+        run = _Run(root, paths, prof, Pool(workers, ray, progress), log)
+        absent = run.unavailable(cells)
+        for variant, why in absent.items():
+            log(f"{name}/{variant}: absent, {why}")
+        outcomes, computed = run.run([c for c in cells if c.variant not in absent])
     info = {"profile": prof.name, "seeds": seeds, "machine": machine(), "data": [str(p) for p in paths]}
-    md = tables.write_table(TABLES[name], outcomes, root, info)
-    pngs = plots.write_plots(TABLES[name], outcomes, root)
+    md = tables.write_table(TABLES[name], outcomes, root, info, absent)
+    pngs = plots.write_plots(TABLES[name], outcomes, root, absent)
     reused = sum(o.reused for o in outcomes)
     return ExperimentResult(name, root, md, tuple(pngs), tuple(outcomes), computed, reused, time.perf_counter() - t0)

@@ -6,13 +6,15 @@ benchmark score (mean CLS x 100 over the test scenarios); metric columns are eac
 score x 100; runtime is the mean over scenarios of the median planner step time (ms). Metric
 tables add the score's 95 % percentile-bootstrap interval over scenarios (``score_interval``), and
 a row we have no planner for (``Row.absent``, so far only in the baselines table) reads ``-`` with
-its reason, beside the paper's number.
+its reason, beside the paper's number. The generalisation table (``columns`` "groups") has a
+column per test group (``scenario.sources.SOURCE_GROUPS`` of each test scenario's source): the
+row's score on that group's scenarios, mean ± std over seeds, with its bootstrap interval.
 """
 
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -21,6 +23,7 @@ import numpy as np
 
 from diffplan.evaluation.stats import Interval, bootstrap_mean, mean_std, mean_std_text
 from diffplan.experiments.cells import TableDef
+from diffplan.scenario.sources import SOURCE_GROUPS, group_of
 
 if TYPE_CHECKING:
     from diffplan.experiments.runner import Outcome
@@ -65,11 +68,19 @@ class RowValues:
                 "planner_failures": self.values("num_planner_failures"),
                 "train_samples": [m.get("train_samples") if m else None for m in self.models],
                 "paper": {"score": self.paper[0], "runtime_ms": self.paper[1]} if self.paper else None,
-                "absent": self.absent or None}
+                "absent": self.absent or None,
+                "test_groups": {g: {"scenarios": n, "per_seed": group_scores(self, g)[0],
+                                    "ci95": _as_dict(group_scores(self, g)[1])} for g, n in test_groups([self])}}
 
 
-def collect(table: TableDef, outcomes: Sequence[Outcome]) -> list[RowValues]:
-    """The table's rows (paper order) per mode, from the outcomes of its cells."""
+def _as_dict(ci: Interval | None) -> dict[str, float | int] | None:
+    return None if ci is None else ci.as_dict()
+
+
+def collect(table: TableDef, outcomes: Sequence[Outcome], absent: Mapping[str, str] | None = None
+            ) -> list[RowValues]:
+    """The table's rows (paper order) per mode, from the outcomes of its cells; ``absent``: variant
+    -> why this run could not compute the row (besides the rows the table has no planner for)."""
     out = []
     for mode in table.modes:
         for row in table.rows:
@@ -77,7 +88,7 @@ def collect(table: TableDef, outcomes: Sequence[Outcome]) -> list[RowValues]:
                            and o.mode == mode), key=lambda o: -1 if o.cell.seed is None else o.cell.seed)
             out.append(RowValues(row.variant, row.label, mode, tuple(o.cell.seed for o in mine),
                                  tuple(o.summary for o in mine), tuple(o.model for o in mine), row.paper.get(mode),
-                                 row.absent))
+                                 row.absent or (absent or {}).get(row.variant, "")))
     return out
 
 
@@ -96,6 +107,42 @@ def score_interval(r: RowValues) -> Interval | None:
 def _interval(r: RowValues) -> str:
     ci = score_interval(r)
     return "-" if ci is None else f"[{ci.low:.2f}, {ci.high:.2f}]"
+
+
+def test_groups(rows: Sequence[RowValues]) -> list[tuple[str, int]]:
+    """The test groups the rows' scenarios come from, with their scenario counts, in
+    ``SOURCE_GROUPS`` order ("other" last); from the summaries' ``scenario_sources``."""
+    sources: dict[str, str] = {}
+    for r in rows:
+        for s in r.summaries:
+            sources.update(s.get("scenario_sources") or {})
+    counts: dict[str, int] = {}
+    for src in sources.values():
+        counts[group_of(src)] = counts.get(group_of(src), 0) + 1
+    order = [*SOURCE_GROUPS, "other"]
+    return [(g, counts[g]) for g in order if g in counts]
+
+
+def group_scores(r: RowValues, group: str) -> tuple[list[float | None], Interval | None]:
+    """The row's score on the test scenarios of ``group``: per seed (mean x 100; None where a seed
+    has none of them), and the bootstrap interval of the seeds' per-scenario mean over the
+    scenarios every seed ran."""
+    per_seed: list[float | None] = []
+    kept: list[dict[str, float]] = []
+    for s in r.summaries:
+        scores, sources = s.get("scenario_scores") or {}, s.get("scenario_sources") or {}
+        mine = {i: float(v) for i, v in scores.items() if group_of(sources.get(i, "")) == group}
+        per_seed.append(100.0 * float(np.mean(list(mine.values()))) if mine else None)
+        kept.append(mine)
+    common = sorted(set.intersection(*(set(k) for k in kept))) if kept else []
+    ci = bootstrap_mean([float(np.mean([k[i] for k in kept])) for i in common]) if common else None
+    return per_seed, ci
+
+
+def _group_cell(r: RowValues, group: str) -> str:
+    per_seed, ci = group_scores(r, group)
+    text = mean_std_text(per_seed)
+    return text if ci is None else f"{text} [{ci.low:.2f}, {ci.high:.2f}]"
 
 
 def _paper(p: tuple[float, float | None] | None, runtime: bool = False) -> str:
@@ -124,6 +171,14 @@ def table_markdown(table: TableDef, rows: Sequence[RowValues]) -> str:
                     "paper Score"]
             body = [[r.variant, _label(r), mean_std_text(r.values("score")), _interval(r),
                      *(mean_std_text(r.metric(m), 1) for m, _ in COLUMNS), _seeds(r), _paper(r.paper)] for r in mine]
+        elif table.columns == "groups":
+            groups = test_groups(mine)
+            head = [table.label_header, "Description", *(f"test: {g} ({n})" for g, n in groups),
+                    f"all ({sum(n for _, n in groups)})", "train samples", "seeds"]
+            body = [[r.variant, _label(r), *(_group_cell(r, g) for g, _ in groups),
+                     f"{mean_std_text(r.values('score'))} {_interval(r)}".removesuffix(" -"),
+                     mean_std_text([m.get("train_samples") if m else None for m in r.models], 0), _seeds(r)]
+                    for r in mine]
         elif table.columns == "runtime":
             head = [table.label_header, "Score", "Runtime (ms, mean per step)", "seeds", "paper Score",
                     "paper Runtime (ms)"]
@@ -135,7 +190,8 @@ def table_markdown(table: TableDef, rows: Sequence[RowValues]) -> str:
             body = [[r.label, mean_std_text(r.values("score")),
                      mean_std_text([m.get("train_samples") if m else None for m in r.models], 0),
                      _seeds(r), _paper(r.paper)] for r in mine]
-        align = ["---" if i < (2 if table.columns == "metrics" else 1) else "---:" for i in range(len(head))]
+        labels = 2 if table.columns in ("metrics", "groups") else 1
+        align = ["---" if i < labels else "---:" for i in range(len(head))]
         lines = ["| " + " | ".join(head) + " |", "|" + "|".join(align) + "|"]
         lines += ["| " + " | ".join(cells) + " |" for cells in body]
         title = f"**{MODE_TITLE[mode]}**\n\n" if len(table.modes) > 1 else ""
@@ -143,15 +199,22 @@ def table_markdown(table: TableDef, rows: Sequence[RowValues]) -> str:
     return "\n\n".join(parts)
 
 
-def write_table(table: TableDef, outcomes: Sequence[Outcome], out: Path, info: dict[str, Any]) -> Path:
-    """``OUT/<table>.md`` and ``OUT/<table>.json``; returns the markdown path."""
-    rows = collect(table, outcomes)
+def write_table(table: TableDef, outcomes: Sequence[Outcome], out: Path, info: dict[str, Any],
+                absent: Mapping[str, str] | None = None) -> Path:
+    """``OUT/<table>.md`` and ``OUT/<table>.json``; returns the markdown path (``absent`` as in
+    ``collect``)."""
+    rows = collect(table, outcomes, absent)
     n = sorted({int(s["num_scenarios"]) for r in rows for s in r.summaries})
     m = info["machine"]
     note = (f"Test scenarios per cell: {', '.join(map(str, n))}. Seeds: {info['seeds']} for trained rows "
             f"('-' = deterministic rule-based planner). Profile: {info['profile']}. "
-            f"Machine: {m['cpu']}, {m['cores']} cores. Paper column: the paper's nuPlan Hard20 numbers "
-            "(another benchmark; compare directions, not values).")
+            f"Machine: {m['cpu']}, {m['cores']} cores. ")
+    if table.columns == "groups":
+        note += ("Each test column: the score on the test scenarios from that source group, mean ± std over "
+                 "seeds [95 % bootstrap CI over those scenarios]; not in the paper.")
+    else:
+        note += "Paper column: the paper's nuPlan Hard20 numbers (another benchmark; compare directions, not values)."
+
     md = f"## {table.title}\n\n{note}\n\n{table_markdown(table, rows)}\n"
     path = out / f"{table.name}.md"
     path.write_text(md)

@@ -53,6 +53,7 @@ from diffplan.scenario.augmentation import (
 )
 from diffplan.scenario.datatypes import FUTURE_STEPS
 from diffplan.scenario.loaders import find_recordings, get_loader
+from diffplan.scenario.sources import resolve_sources
 
 SCHEMA_VERSION = 2  #: 2: the ego steering feature follows the simulator's logged-state rule
 MANIFEST = "manifest.json"
@@ -427,11 +428,14 @@ class CachedDataset(Dataset[PlanningFeatures]):
 
     Opening checks the schema version, the feature config (when ``cfg`` is given) and the sha256
     of the index and of the split's chunks; any mismatch raises DataError asking for a rebuild.
-    Chunks are decoded whole and kept in an LRU of ``cache_chunks`` entries.
+    Chunks are decoded whole and kept in an LRU of ``cache_chunks`` entries. ``sources`` (source
+    or group names of ``scenario.sources``; None: all) keeps only those sources' samples;
+    ``positions[i]`` is then sample i's index in the whole split (for per-split side files such as
+    the cached F_sem).
     """
 
     def __init__(self, root: Path | str, split: str = "train", cfg: FeatureConfig | None = None,
-                 cache_chunks: int = 8) -> None:
+                 cache_chunks: int = 8, sources: Sequence[str] | None = None) -> None:
         if split not in SPLITS:
             raise DataError(root, "split", split, f"use one of {', '.join(SPLITS)}")
         self.root = Path(root)
@@ -448,6 +452,14 @@ class CachedDataset(Dataset[PlanningFeatures]):
         self.manifest = _manifest(self.root, data)
         self._chunk_info: list[dict[str, Any]] = list(data["chunks"])
         self.samples = [s for s in json.loads((self.root / INDEX).read_text()) if s["split"] == split]
+        self.split_size = len(self.samples)
+        self.positions = np.arange(len(self.samples))
+        self.sources: frozenset[str] | None = None
+        if sources is not None:
+            self.sources = resolve_sources(sources, data["per_source"], self.root / MANIFEST, "sources")
+            keep = [i for i, smp in enumerate(self.samples) if smp["source"] in self.sources]
+            self.positions = np.asarray(keep, dtype=np.intp)
+            self.samples = [self.samples[i] for i in keep]
         self.split = split
         self._chunks: OrderedDict[int, dict[str, NDArray[Any]]] = OrderedDict()
         self.cache_chunks = max(1, cache_chunks)

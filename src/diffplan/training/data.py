@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -129,12 +129,15 @@ class PlanningDataModule(L.LightningDataModule):
     samples are then perturbed (``PerturbedDataset``, seeded from ``seed``), validation never.
     ``start_repeats`` > 1: every start sample (``start_samples``) of a cache's training split comes
     that many times per epoch (in its chunk's shuffled window), the others once.
+    ``sources``: a cache's samples of these source or group names only (``scenario.sources``), in
+    both splits; None: every source.
     """
 
     def __init__(self, data_dir: Path | None = None, batch_size: int = 32, num_workers: int = 0, seed: int = 0,
                  train_set: Dataset[PlanningFeatures] | None = None,
                  val_set: Dataset[PlanningFeatures] | None = None, semantic: bool = False,
-                 perturb: float | PerturbConfig = 0.0, start_repeats: int = 1) -> None:
+                 perturb: float | PerturbConfig = 0.0, start_repeats: int = 1,
+                 sources: Sequence[str] | None = None) -> None:
         super().__init__()
         if data_dir is None and train_set is None:
             raise ValueError("PlanningDataModule needs data_dir or train_set")
@@ -145,14 +148,19 @@ class PlanningDataModule(L.LightningDataModule):
         self.semantic = semantic
         self.perturb = perturb if isinstance(perturb, PerturbConfig) else PerturbConfig(prob=float(perturb))
         self.start_repeats = start_repeats
+        self.sources = None if sources is None else tuple(sources)
         self.num_start_samples: int | None = None
 
     def setup(self, stage: str | None = None) -> None:
         if self.train_set is None and self.data_dir is not None:
             from diffplan.features.dataset import CachedDataset
 
-            self.train_set = CachedDataset(self.data_dir, "train")
-            self.val_set = CachedDataset(self.data_dir, "val")
+            train = self.train_set = CachedDataset(self.data_dir, "train", sources=self.sources)
+            val = self.val_set = CachedDataset(self.data_dir, "val", sources=self.sources)
+            if train.sources is not None:
+                rank_zero_info(f"training sources {', '.join(sorted(train.sources))}: {len(train)} of "
+                               f"{train.split_size} training samples, {len(val)} of {val.split_size} "
+                               "validation samples")
             if self.semantic:
                 from diffplan.model.semantics.cache import SemanticDataset
 

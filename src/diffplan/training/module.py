@@ -63,6 +63,9 @@ class TrainConfig:
     # fine-tuned through the refinement from a trained M1. Same network; only the refinement's
     # weight network (absent in M1) may be missing from it and starts as a fresh one does.
     init_from: str = ""
+    # train and validate on these sources of the cache only: comma-separated source or group names
+    # (scenario.sources.SOURCE_GROUPS, e.g. "motorway" or "urban,sumo"; "" = every source)
+    train_sources: str = ""
 
     def __post_init__(self) -> None:
         checks = {"lr": self.lr > 0, "epochs": self.epochs >= 1, "batch_size": self.batch_size >= 1,

@@ -35,6 +35,7 @@ from lightning.pytorch.loggers import CSVLogger, Logger
 from diffplan.errors import CheckpointError, DataError, DiffplanError
 from diffplan.model.config import PlannerModelConfig
 from diffplan.model.config import preset as model_preset
+from diffplan.scenario.sources import parse_names
 from diffplan.training.checkpoint import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -216,7 +217,8 @@ def train(preset: str, data_dir: Path | None, out_dir: Path, overrides: dict[str
     dm = datamodule or PlanningDataModule(data_dir, train_cfg.batch_size, train_cfg.num_workers, train_cfg.seed,
                                           semantic=model_cfg.semantic_dim > 0,  # M3 / M3*: cached F_sem
                                           perturb=train_cfg.perturb_prob,  # training split only
-                                          start_repeats=train_cfg.start_repeats)
+                                          start_repeats=train_cfg.start_repeats,
+                                          sources=parse_names(train_cfg.train_sources) or None)
     module = PlannerModule(model_cfg.to_dict(), train_cfg.to_dict())
     ckpt = latest_checkpoint(run / "checkpoints") if resume else None
     if train_cfg.init_from and ckpt is None:  # a resumed run has these weights, trained on, in its checkpoint

@@ -198,13 +198,13 @@ class SemanticDataset(Dataset[tuple[PlanningFeatures, NDArray[np.float32]]]):
 
     def __init__(self, base: CachedDataset) -> None:
         self.base = base
-        self.features = read_semantic(base.root, base.split, rows=len(base))
+        self.features = read_semantic(base.root, base.split, rows=base.split_size)
 
     def __len__(self) -> int:
         return len(self.base)
 
     def __getitem__(self, i: int) -> tuple[PlanningFeatures, NDArray[np.float32]]:
-        return self.base[i], self.features[i]
+        return self.base[i], self.features[int(self.base.positions[i])]
 
 
 def collate_semantic(samples: list[tuple[PlanningFeatures, NDArray[np.float32]]]) -> SemanticBatch:
