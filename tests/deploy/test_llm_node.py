@@ -125,6 +125,8 @@ def test_llm_node_calls_the_llm_only_on_scheduled_steps(schedule: str, llm_run: 
         feed(world, node, inp)
         node.process()
         received += tap.poll()
+    t_fed = time.monotonic()  # the node last heard the world before this (its silence clock runs from then)
+
     def all_received() -> bool:
         received.extend(tap.poll())
         return len(received) >= len(forwards)
@@ -142,11 +144,13 @@ def test_llm_node_calls_the_llm_only_on_scheduled_steps(schedule: str, llm_run: 
         expected = encoder.features(batch, reference_instructions(batch))[0].numpy()
         assert np.allclose(received[1].feature, expected, atol=1e-5)
         assert received[1].meta.stamp_ns <= time.time_ns()
-        # the world goes silent: the node exits by itself
-        t_last = time.monotonic()
+        # the world goes silent: the node exits by itself, world_timeout_s after it last heard it (the
+        # checks above may take a while on a loaded machine: the lower bound counts from the last feed)
+        t_run = time.monotonic()
         with caplog.at_level(logging.INFO, logger="diffplan.deploy.llm"):
             node.run()
-        assert deploy_cfg.world_timeout_s - 0.5 <= time.monotonic() - t_last < deploy_cfg.world_timeout_s + 5.0
+        assert time.monotonic() - t_fed >= deploy_cfg.world_timeout_s - 0.5
+        assert time.monotonic() - t_run < deploy_cfg.world_timeout_s + 5.0
         assert "LLM node exits (world silent): 12 steps, 4 LLM calls" in caplog.text
     else:  # Eq. 8 on the published C_t, and the next call exactly K frames later (Eq. 9)
         assert forwards[0] == 0
