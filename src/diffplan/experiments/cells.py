@@ -9,8 +9,8 @@ The scheduler's "interaction factor" of the paper is our ``conflicts`` factor (E
 
 The paper's six tables (``TABLES``, beside our generalisation table) follow the paper's layout,
 row order and labels; ``Row.paper`` holds the paper's own numbers (nuPlan Hard20) for the side
-column. The paper's ablations are reactive
-(CLS-R: its M3 row equals the reactive table's 78.29), so they run in reactive mode here too.
+column. The paper's ablations are reactive (CLS-R: its M3 row equals the reactive table's 78.29),
+so they run in reactive mode here too.
 
 The baselines table's learned rows are recipes of our stack (``BASELINE_RECIPES``; facts and file
 references in docs/baselines.md): PlanTF (``architecture`` plantf), PLUTO with and without its

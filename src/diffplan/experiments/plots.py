@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 
 from diffplan.evaluation.stats import mean_std
 from diffplan.experiments.cells import RADII, TableDef
-from diffplan.experiments.tables import MODE_TITLE, RowValues, collect, group_scores, test_groups
+from diffplan.experiments.tables import MODE_TITLE, RowValues, collect, group_seed_scores, test_groups
 
 if TYPE_CHECKING:
     from diffplan.experiments.runner import Outcome
@@ -87,7 +87,7 @@ def generalization_heatmap(rows: Sequence[RowValues], path: Path, title: str) ->
         grid = np.full((len(mine), len(groups)), np.nan)
         for i, r in enumerate(mine):
             for j, g in enumerate(groups):
-                kept = [v for v in group_scores(r, g)[0] if v is not None]
+                kept = [v for v in group_seed_scores(r, g) if v is not None]
                 if kept:
                     grid[i, j] = float(np.mean(kept))
         image = ax.imshow(grid, vmin=0, vmax=100, cmap="viridis", aspect="auto")

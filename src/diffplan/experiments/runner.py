@@ -276,16 +276,25 @@ class _Run:
         self.out, self.data, self.profile, self.pool, self.log = out, list(data), profile, pool, log
         self.inputs = input_fingerprint(self.data)
         self.art = out / "artefacts"
+        self._datasets: dict[DataOptions, tuple[Path, dict[str, Any]]] = {}
 
     def dataset(self, opts: DataOptions) -> Path:
+        """The feature cache of ``opts``, built (or checked for reuse) once per run."""
+        return self._dataset(opts)[0]
+
+    def _dataset(self, opts: DataOptions) -> tuple[Path, dict[str, Any]]:
+        """(cache path, its manifest document); checking a cache for reuse hashes every input file,
+        so it is done once per ``DataOptions``."""
         from diffplan.features.dataset import build_dataset
 
-        path = self.art / "datasets" / _key("dataset", asdict(opts), self.inputs)
-        m = build_dataset(self.data, path, augment=opts.augment, radius=opts.radius, seed=opts.seed,
-                          sample_every=opts.sample_every, log=self.log)
-        if m.per_split.get("train", 0) == 0:
-            raise DataError(path, "per_split.train", 0, "the data gives no training samples")
-        return path
+        if opts not in self._datasets:
+            path = self.art / "datasets" / _key("dataset", asdict(opts), self.inputs)
+            m = build_dataset(self.data, path, augment=opts.augment, radius=opts.radius, seed=opts.seed,
+                              sample_every=opts.sample_every, log=self.log)
+            if m.per_split.get("train", 0) == 0:
+                raise DataError(path, "per_split.train", 0, "the data gives no training samples")
+            self._datasets[opts] = (path, m.data)
+        return self._datasets[opts]
 
     def benchmark(self) -> Benchmark:
         import json
@@ -355,15 +364,11 @@ class _Run:
 
     def models(self, cells: Sequence[Cell]) -> dict[str, tuple[dict[str, Any], str | None]]:
         """Every model the cells need, trained once: model-spec key -> (model info, LLM run or None)."""
-        datasets: dict[str, Path] = {}
         llm_jobs: dict[str, LLMJob] = {}
         model_jobs: dict[str, tuple[ModelJob, str | None]] = {}
         for c in cells:
             assert c.data is not None and c.model_spec() is not None
-            dkey = digest(asdict(c.data))
-            if dkey not in datasets:
-                datasets[dkey] = self.dataset(c.data)
-            data_dir, llm_run = datasets[dkey], None
+            data_dir, llm_run = self.dataset(c.data), None
             if c.llm is not None:
                 lkey = _key("llm", {"data": asdict(c.data), "llm": asdict(c.llm)}, self.inputs)
                 llm_run = str(self.art / "llm" / lkey)
@@ -389,16 +394,15 @@ class _Run:
     def unavailable(self, cells: Sequence[Cell]) -> dict[str, str]:
         """variant -> why it cannot run: the cells trained on source groups (``train_sources``) of
         which the data holds no training sample (e.g. ``motorway`` on SUMO data alone)."""
-        from diffplan.features.dataset import open_manifest
-        from diffplan.scenario.sources import SOURCE_GROUPS, parse_names
+        from diffplan.scenario.sources import expand, parse_names
 
         out: dict[str, str] = {}
         for c in cells:
             names = parse_names(str(dict(c.train).get("train_sources", "")))
             if not names or c.variant in out or c.data is None:
                 continue
-            train = open_manifest(self.dataset(c.data), verify=False).data.get("per_split_source", {}).get("train", {})
-            wanted = {s for n in names for s in SOURCE_GROUPS.get(n, (n,))}
+            train = self._dataset(c.data)[1].get("per_split_source", {}).get("train", {})
+            wanted = expand(names)
             if not any(train.get(s, 0) for s in wanted):
                 out[c.variant] = f"the data holds no training samples from {', '.join(sorted(wanted))}"
         return out

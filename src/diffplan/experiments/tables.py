@@ -55,7 +55,8 @@ class RowValues:
     def metric(self, name: str) -> list[float | None]:
         return [s["metrics"].get(name) for s in self.summaries]
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self, groups: bool = False) -> dict[str, Any]:
+        """The row as JSON; ``groups`` adds its score per test group (the generalisation table)."""
         scores = [v for v in self.values("score") if v is not None]
         mean, std = mean_std(scores)
         ci = score_interval(self)
@@ -69,12 +70,12 @@ class RowValues:
                 "train_samples": [m.get("train_samples") if m else None for m in self.models],
                 "paper": {"score": self.paper[0], "runtime_ms": self.paper[1]} if self.paper else None,
                 "absent": self.absent or None,
-                "test_groups": {g: {"scenarios": n, "per_seed": group_scores(self, g)[0],
-                                    "ci95": _as_dict(group_scores(self, g)[1])} for g, n in test_groups([self])}}
+                **({"test_groups": {g: _group_dict(self, g, n) for g, n in test_groups([self])}} if groups else {})}
 
 
-def _as_dict(ci: Interval | None) -> dict[str, float | int] | None:
-    return None if ci is None else ci.as_dict()
+def _group_dict(r: RowValues, group: str, n: int) -> dict[str, Any]:
+    ci = group_interval(r, group)
+    return {"scenarios": n, "per_seed": group_seed_scores(r, group), "ci95": None if ci is None else ci.as_dict()}
 
 
 def collect(table: TableDef, outcomes: Sequence[Outcome], absent: Mapping[str, str] | None = None
@@ -123,25 +124,31 @@ def test_groups(rows: Sequence[RowValues]) -> list[tuple[str, int]]:
     return [(g, counts[g]) for g in order if g in counts]
 
 
-def group_scores(r: RowValues, group: str) -> tuple[list[float | None], Interval | None]:
-    """The row's score on the test scenarios of ``group``: per seed (mean x 100; None where a seed
-    has none of them), and the bootstrap interval of the seeds' per-scenario mean over the
-    scenarios every seed ran."""
-    per_seed: list[float | None] = []
-    kept: list[dict[str, float]] = []
+def _group_members(r: RowValues, group: str) -> list[dict[str, float]]:
+    """Per seed, the scores in [0, 1] by id of the row's test scenarios from ``group``."""
+    out = []
     for s in r.summaries:
         scores, sources = s.get("scenario_scores") or {}, s.get("scenario_sources") or {}
-        mine = {i: float(v) for i, v in scores.items() if group_of(sources.get(i, "")) == group}
-        per_seed.append(100.0 * float(np.mean(list(mine.values()))) if mine else None)
-        kept.append(mine)
+        out.append({i: float(v) for i, v in scores.items() if group_of(sources.get(i, "")) == group})
+    return out
+
+
+def group_seed_scores(r: RowValues, group: str) -> list[float | None]:
+    """The row's score on the test scenarios of ``group``, per seed (mean x 100; None where a seed
+    has none of them)."""
+    return [100.0 * float(np.mean(list(m.values()))) if m else None for m in _group_members(r, group)]
+
+
+def group_interval(r: RowValues, group: str) -> Interval | None:
+    """The bootstrap interval of the seeds' per-scenario mean over the scenarios of ``group``
+    every seed ran (None when there is none)."""
+    kept = _group_members(r, group)
     common = sorted(set.intersection(*(set(k) for k in kept))) if kept else []
-    ci = bootstrap_mean([float(np.mean([k[i] for k in kept])) for i in common]) if common else None
-    return per_seed, ci
+    return bootstrap_mean([float(np.mean([k[i] for k in kept])) for i in common]) if common else None
 
 
 def _group_cell(r: RowValues, group: str) -> str:
-    per_seed, ci = group_scores(r, group)
-    text = mean_std_text(per_seed)
+    text, ci = mean_std_text(group_seed_scores(r, group)), group_interval(r, group)
     return text if ci is None else f"{text} [{ci.low:.2f}, {ci.high:.2f}]"
 
 
@@ -218,6 +225,7 @@ def write_table(table: TableDef, outcomes: Sequence[Outcome], out: Path, info: d
     md = f"## {table.title}\n\n{note}\n\n{table_markdown(table, rows)}\n"
     path = out / f"{table.name}.md"
     path.write_text(md)
+    groups = table.columns == "groups"
     (out / f"{table.name}.json").write_text(json.dumps({"table": table.name, "title": table.title, **info,
-                                                        "rows": [r.to_dict() for r in rows]}, indent=1))
+                                                        "rows": [r.to_dict(groups) for r in rows]}, indent=1))
     return path

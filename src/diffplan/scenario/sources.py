@@ -42,23 +42,23 @@ def parse_names(text: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
 
 
+def expand(names: Iterable[str]) -> frozenset[str]:
+    """The sources ``names`` stand for: a group name gives its members, any other name itself."""
+    return frozenset(s for n in names for s in SOURCE_GROUPS.get(n, (n,)))
+
+
 def resolve_sources(names: Iterable[str], known: Iterable[str], where: str | Path, field: str) -> frozenset[str]:
     """The sources ``names`` stand for (group names expanded), among the ``known`` ones.
 
     A name that is neither a group nor a known source is a ``DataError`` on ``where``/``field``
     naming it and listing what is known; so is a selection that keeps none of the known sources
     (e.g. ``ego-logged`` on a cache built from SUMO alone)."""
-    known_set = set(known)
-    wanted: set[str] = set()
+    known_set, names = set(known), list(names)
     for name in names:
-        if name in SOURCE_GROUPS:
-            wanted.update(SOURCE_GROUPS[name])
-        elif name in known_set:
-            wanted.add(name)
-        else:
+        if name not in SOURCE_GROUPS and name not in known_set:
             raise DataError(where, field, name, f"neither a source group ({', '.join(SOURCE_GROUPS)}) nor a "
                                                 f"source of the data ({', '.join(sorted(known_set)) or 'none'})")
-    kept = frozenset(wanted & known_set)
+    kept = expand(names) & known_set
     if not kept:
         raise DataError(where, field, ",".join(names), f"selects none of the data's sources "
                                                        f"({', '.join(sorted(known_set)) or 'none'})")
