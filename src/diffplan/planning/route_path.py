@@ -1,7 +1,9 @@
 """The drivable centreline along a route (what nuPlan's IDM and PDM-Closed planners follow).
 
 nuPlan routes are roadblocks (all lanes of a road section); ours are lane ids. A roadblock is
-approximated by a route lane together with its left/right neighbours. The centreline is the
+approximated by a route lane together with its left/right neighbours of the same kind: a bicycle
+or bus lane beside a car's route is not part of it (nuPlan's roadblocks hold vehicle lanes only;
+SUMO, CommonRoad, Argoverse and Waymo maps put bicycle lanes next to them). The centreline is the
 successor chain (no lane changes) from the ego's lane through those candidates that gets
 furthest along the route, shortest on ties (nuPlan: BFS for IDM, Dijkstra for PDM-Closed).
 """
@@ -49,14 +51,18 @@ class Centerline:
 
 
 def route_candidates(lane_map: LaneMap, route: tuple[str, ...]) -> dict[str, int]:
-    """Lane id -> route index for route lanes and their neighbours (the roadblock approximation)."""
+    """Lane id -> route index for route lanes and their neighbours of the same kind (the roadblock
+    approximation)."""
+    lanes = lane_map.lanes
     out: dict[str, int] = {}
     for i, lid in enumerate(route):
-        if lid not in lane_map.lanes:
+        if lid not in lanes:
             continue
-        lane = lane_map.lanes[lid]
-        for cand in (lid, *lane.left_neighbors, *lane.right_neighbors):
-            out.setdefault(cand, i)
+        lane = lanes[lid]
+        out.setdefault(lid, i)
+        for cand in (*lane.left_neighbors, *lane.right_neighbors):
+            if cand in lanes and lanes[cand].kind == lane.kind:
+                out.setdefault(cand, i)
     return out
 
 
