@@ -1,6 +1,6 @@
 """Software-in-the-loop benchmark: world, planner and LLM nodes as processes over Cyclone DDS, in real time.
 
-    python benchmarks/sil.py [--quick] [--planner pdm-closed] [--data DIR ...] [--out DIR] [--no-fault]
+    python benchmarks/sil.py [--quick] [--planner pdm-closed] [--data DIR ...] [--out DIR] [--no-fault] [--no-reference]
 
 Scenarios: SUMO's default data (generated into a temporary folder unless ``--data`` is given:
 2 simulated minutes of the default network, 1 with ``--quick``), with
@@ -9,6 +9,14 @@ there. The full run takes 10 SUMO scenarios of 15 s (plus the real ones); ``--qu
 scenarios of 4 s and finishes in under a minute. Scenarios are chosen round robin over scenario
 types, in id order (skipping any whose ego box starts inside another agent's), so a run is
 repeatable.
+
+The reference, side by side (skipped with ``--no-reference``): the same planner on the same
+scenarios in the in-process closed loop of ``diffplan evaluate`` (reactive agents, the same
+duration, the planner called every 0.1 s with no transport and no latency), judged by the same
+success rule (an episode with any contact counts as ended by it, as the world node ends it). Where
+the two agree, what the SIL misses is the planner's, not the deployment's. The RESULT line adds the
+reference's success rate, collision rate and score, how many verdicts agree and the largest score
+difference.
 
 Then the LLM-kill fault run (skipped with ``--no-fault``): the learned planner and the LLM node
 over 8 SUMO scenarios of 8 s (chosen the same way; enough driving for the LLM node to start twice
@@ -40,14 +48,18 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from rich.console import Console
+from rich.table import Table
 
 from diffplan.deploy.config import DeployConfig, ScenarioLibrary
-from diffplan.deploy.sil import LlmSpec, SilReport, SilRun, run_sil
-from diffplan.deploy.world_node import ego_collides
+from diffplan.deploy.sil import LlmSpec, Outcome, SilReport, SilRun, outcome, run_sil
+from diffplan.deploy.world_node import END_COLLISION, END_COMPLETED, ego_collides
+from diffplan.errors import DataError
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.report import wide_console
+from diffplan.evaluation.runner import evaluate_scenario
 from diffplan.evaluation.scenarios import load_scenarios
-from diffplan.scenario.datatypes import Scenario
+from diffplan.metrics.collisions import collisions
+from diffplan.scenario.datatypes import DT, Scenario
 from diffplan.sim.simulator import SimConfig, SimWorld
 
 REPO = Path(__file__).resolve().parents[1]
@@ -87,6 +99,53 @@ def sumo_data(given: Sequence[Path], tmp: Path, minutes: float) -> list[Path]:
     from diffplan.scenario import sumo_gen
 
     return [sumo_gen.generate(sumo_gen.DEFAULT_NETWORK, tmp / "sumo", minutes=minutes, seed=0)]
+
+
+def closed_loop_reference(scenarios: Sequence[Scenario], planner: PlannerSpec,
+                          seconds: float) -> dict[str, Outcome | str]:
+    """Scenario id -> its run in the in-process closed loop (``diffplan evaluate``'s, reactive,
+    ``seconds`` long) judged by the SIL's success rule, or the reason it could not be scored."""
+    cfg = SimConfig(mode="reactive", steps=max(1, round(seconds / DT)))
+    out: dict[str, Outcome | str] = {}
+    for scn in scenarios:
+        _, run = evaluate_scenario(scn, planner, cfg)
+        if run.failure:
+            out[scn.id] = f"planner: {run.failure}"
+            continue
+        try:  # the world node ends an episode at the first contact: so does the success rule here
+            out[scn.id] = outcome(run.log, END_COLLISION if collisions(run.log) else END_COMPLETED)
+        except DataError as exc:
+            out[scn.id] = f"not scorable: {exc.reason}"
+    return out
+
+
+def compare_reference(report: SilReport, reference: dict[str, Outcome | str], console: Console) -> dict[str, object]:
+    """The side-by-side table and the reference's RESULT figures."""
+    table = Table(title="SIL against the in-process closed loop (same planner, scenarios and duration)")
+    table.add_column("scenario")
+    for col in ("SIL score", "ref. score", "SIL ok", "ref. ok", "SIL prog.", "ref. prog."):
+        table.add_column(col, justify="right")
+    table.add_column("ref. zeroed by")
+    pairs = [(e, reference.get(e.scenario_id, "not run")) for e in report.episodes]
+    scored = [(e, r) for e, r in pairs if isinstance(r, Outcome)]
+    for e, r in pairs:
+        if isinstance(r, Outcome):
+            table.add_row(e.scenario_id, f"{e.score:.2f}", f"{r.score:.2f}", "yes" if e.success else "no",
+                          "yes" if r.success else "no", f"{e.progress_ratio:.2f}", f"{r.progress_ratio:.2f}",
+                          r.failure.split(":")[0] if r.failure else "")
+        else:
+            table.add_row(e.scenario_id, f"{e.score:.2f}", "-", "yes" if e.success else "no", "-",
+                          f"{e.progress_ratio:.2f}", "-", r)
+    console.print(table)
+    n = len(scored)
+    return {
+        "reference_success_rate": sum(r.success for _, r in scored) / n if n else None,
+        "reference_collision_rate": sum(r.collided for _, r in scored) / n if n else None,
+        "reference_score": 100.0 * sum(r.score for _, r in scored) / n if n else None,
+        "reference_scored": n,
+        "success_agreement": sum(e.success == r.success for e, r in scored),
+        "score_abs_diff_max": max((abs(e.score - r.score) for e, r in scored), default=None),
+    }
 
 
 def random_models(folder: Path) -> tuple[Path, Path]:
@@ -132,6 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--no-fault", action="store_true", help="skip the LLM-kill fault run")
     p.add_argument("--schedule", default="adaptive", help="the LLM node's schedule in the fault run")
+    p.add_argument("--no-reference", action="store_true", help="skip the in-process closed-loop reference")
     args = p.parse_args(argv)
     console = wide_console()
     tmp = Path(tempfile.mkdtemp(prefix="diffplan-sil-bench-"))
@@ -157,6 +217,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     console.print(f"SIL benchmark: {len(chosen)} scenarios x {seconds:g} s, planner {args.planner}, "
                   f"{platform.machine()} {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; output {out}")
     report = run_sil(run, library=library, console=console)
+    reference: dict[str, object] = {}
+    if not args.no_reference:
+        console.print("Reference: the same scenarios in the in-process closed loop")
+        reference = compare_reference(report, closed_loop_reference(chosen, PlannerSpec(args.planner), seconds),
+                                      console)
     fault: SilReport | None = None
     if not args.no_fault:
         ids = tuple(s.id for s in faulted)
@@ -169,6 +234,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "planner_compute_ms_p50", "realtime_factor", "late_world_ticks", "score", "num_scenarios")
     result = {k: s[k] for k in keys} | {"planner": args.planner, "seconds_per_scenario": seconds,
                                         "launch_failure": s["launch_failure"], "llm_kill_recovered": None}
+    result |= reference
     ok = report.launch.ok
     if fault is not None:
         f = fault.summary

@@ -59,7 +59,7 @@ from rich.table import Table
 
 from diffplan.deploy.config import DeployConfig, ScenarioLibrary, ScenarioRef
 from diffplan.deploy.launch import Launcher, LaunchResult, NodeSpec
-from diffplan.deploy.world_node import END_COMPLETED, load_rollout, write_json
+from diffplan.deploy.world_node import END_COLLISION, END_COMPLETED, load_rollout, write_json
 from diffplan.errors import DataError
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.report import SHORT
@@ -367,29 +367,52 @@ def _traversal_s(sim_log: SimulationLog) -> float | None:
     return float(sim_log.timestamps[reached[0]]) if len(reached) else None
 
 
-def judge(sim_log: SimulationLog, rec: dict[str, Any]) -> EpisodeResult:
-    """Score one episode and apply the success rule (see the module docstring)."""
+@dataclass(frozen=True)
+class Outcome:
+    """What an episode's log scores, by the success rule of the module docstring."""
+
+    score: float
+    success: bool
+    collided: bool
+    at_fault: bool
+    stuck: bool
+    progress_ratio: float
+    traversal_s: float | None
+    failure: str  #: what zeroed the score (nuPlan multiplier metrics), if anything
+
+
+def outcome(sim_log: SimulationLog, end: str) -> Outcome:
+    """Score a log that ended with ``end`` (``END_COMPLETED``, ``END_COLLISION``, ...) and apply the
+    success rule. Raises DataError for a log the metrics cannot score (e.g. a step or two long)."""
     from diffplan.metrics import score_log
     from diffplan.metrics.collisions import collisions
 
-    try:
-        score = score_log(sim_log)
-    except DataError as exc:  # e.g. an episode that ended after a step or two cannot be filtered for comfort
-        return _unscored(sim_log, rec, f"not scorable: {exc.reason}")
+    score = score_log(sim_log)
     cols = collisions(sim_log)
     at_fault = any(c.at_fault for c in cols)
     ratio = score.metric_scores.get("ego_progress_along_expert_route")
     ratio = 0.0 if ratio is None else float(ratio)
     stuck = _stuck(sim_log)
-    success = rec["end"] == END_COMPLETED and not at_fault and not stuck and ratio >= SUCCESS_PROGRESS
+    success = end == END_COMPLETED and not at_fault and not stuck and ratio >= SUCCESS_PROGRESS
+    return Outcome(score=float(score.score), success=success, collided=bool(cols) or end == END_COLLISION,
+                   at_fault=at_fault, stuck=stuck, progress_ratio=ratio,
+                   traversal_s=_traversal_s(sim_log) if success else None, failure=score.failure)
+
+
+def judge(sim_log: SimulationLog, rec: dict[str, Any]) -> EpisodeResult:
+    """Score one episode and apply the success rule (see the module docstring)."""
+    try:
+        o = outcome(sim_log, rec["end"])
+    except DataError as exc:  # e.g. an episode that ended after a step or two cannot be filtered for comfort
+        return _unscored(sim_log, rec, f"not scorable: {exc.reason}")
     return EpisodeResult(
-        scenario_id=rec["scenario_id"], end=rec["end"], detail=rec.get("detail", ""), score=float(score.score),
-        success=success, collided=bool(cols) or rec["end"] == "collision", at_fault=at_fault, stuck=stuck,
-        progress_ratio=ratio, traversal_s=_traversal_s(sim_log) if success else None,
+        scenario_id=rec["scenario_id"], end=rec["end"], detail=rec.get("detail", ""), score=o.score,
+        success=o.success, collided=o.collided, at_fault=o.at_fault, stuck=o.stuck,
+        progress_ratio=o.progress_ratio, traversal_s=o.traversal_s,
         sim_s=float(sim_log.timestamps[-1]), wall_s=float(rec["wall_s"]), trajectories=int(rec["trajectories"]),
         planner_sessions=int(rec["planner_sessions"]), stale_steps=int(rec["stale_steps"]),
         fallback_steps=int(rec["fallback_steps"]), late_ticks=int(rec["late_ticks"]),
-        latency_ms=tuple(rec["latency_ms"]), rejected=dict(rec["rejected"]), failure=score.failure)
+        latency_ms=tuple(rec["latency_ms"]), rejected=dict(rec["rejected"]), failure=o.failure)
 
 
 def _unscored(sim_log: SimulationLog, rec: dict[str, Any], why: str) -> EpisodeResult:
