@@ -194,12 +194,14 @@ def test_fixed_schedules_call_the_llm_every_k_steps_and_reuse_in_between(name: s
                                                                           expected: int) -> None:
     llm = _CountingFeatures()
     source = sch.ScheduledSemantics(llm, sch.get_schedule(name))
-    outs = [source.step(ctx) for ctx in _contexts(steps)]
+    steps_done = [source.step(ctx) for ctx in _contexts(steps)]
+    outs = [s.feature for s in steps_done]
     assert len(llm.calls) == source.calls == expected == math.ceil(steps / source.schedule.interval)
     k = source.schedule.interval
     for t, out in enumerate(outs):
         assert out is outs[t - t % k]  # the very tensor of the last update (Eq. 9)
     assert [r.step for r in source.records if r.called] == list(range(0, steps, k))
+    assert all(s.record is r for s, r in zip(steps_done, source.records, strict=True))  # each step's own record
 
 
 def test_adaptive_reuse_follows_each_update_complexity() -> None:

@@ -176,7 +176,6 @@ class LlmNode:
             self.stats.skipped += inp.iteration - self.last_iteration - 1
         self.last_iteration = inp.iteration
         semantic = self.source.semantic
-        calls = semantic.calls
         try:
             t0 = time.perf_counter()
             feats = features_from_sim(self.init, inp, self.source.features)
@@ -184,7 +183,7 @@ class LlmNode:
             self.stats.feature_ms.append((time.perf_counter() - t0) * 1e3)
             ctx = StepContext(inp.iteration, feats, batch, self.init.map, self.init.route, _origin(self.init, inp),
                               inp.traffic_lights)
-            feature = semantic.step(ctx)
+            step = semantic.step(ctx)
         except Exception as exc:  # one bad step must not take the node down: the planner keeps the last feature
             self.stats.failures += 1
             if self.stats.failures <= self.log_failures or self.stats.failures % 100 == 0:
@@ -192,12 +191,12 @@ class LlmNode:
                           type(exc).__name__, exc)
             return None
         self.stats.steps += 1
-        if semantic.calls == calls:
+        rec = step.record
+        if not rec.called:
             return None
         self.stats.calls += 1
-        rec = semantic.records[-1]
         complexity = 0.0 if math.isnan(rec.complexity) else rec.complexity  # fixed schedules do not compute C_t
-        vec = feature.detach().float().cpu().numpy().reshape(-1)
+        vec = step.feature.detach().float().cpu().numpy().reshape(-1)
         r = self.route
         meta = self.feature_out.next_meta(ego.meta.stamp_ns)
         self.feature_out.write(msg.encode_semantic_feature(meta, r.episode, r.ref.scenario_id, inp.iteration, vec,

@@ -282,8 +282,9 @@ class LearnedPlanner(Planner):
             from diffplan.model.semantics.scheduler import StepContext
 
             ctx = StepContext(inp.iteration, feats, batch, self._init.map, self._init.route, origin, inp.traffic_lights)
-            semantic = self.semantic.step(ctx)[:, None]  # (1, 1, D): one semantic token
-            update = _semantic_update(self.semantic.records[-1], semantic)
+            step = self.semantic.step(ctx)
+            semantic = step.feature[:, None]  # (1, 1, D): one semantic token
+            update = _semantic_update(step.record, semantic)
         t2 = time.perf_counter()
         with torch.inference_mode():
             out = self.model(batch, semantic)

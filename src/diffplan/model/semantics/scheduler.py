@@ -341,6 +341,14 @@ class StepRecord:
     instruction: str = ""
 
 
+@dataclass(frozen=True, eq=False)
+class SemanticStep:
+    """One step's F_sem (1, D) (the last update's very tensor when it was reused) and its record."""
+
+    feature: Tensor
+    record: StepRecord
+
+
 class ScheduledSemantics:
     """F_sem for every planner step, the frozen LLM called only when the schedule says so.
 
@@ -371,12 +379,11 @@ class ScheduledSemantics:
                                                     needs_lane_change(ctx.lane_map, ctx.route, ctx.origin)),
                        variation=max(agent_variation(feats, cfg), light))
 
-    def step(self, ctx: StepContext) -> Tensor:
+    def step(self, ctx: StepContext) -> SemanticStep:
         """F_sem (1, D) for this step: a fresh one when due, else the last one (the LLM is not run)."""
         self._lights.append(dict(ctx.lights))
         if not self.clock.due(ctx.step) and self._last is not None:
-            self.records.append(StepRecord(ctx.step, called=False))
-            return self._last
+            return self._record(self._last, StepRecord(ctx.step, called=False))
         f = ctx.features
         maneuvers = nav.from_reference_lines(f.ref_points, f.ref_heading, f.ref_point_valid, f.ref_valid)
         text = nav.instruction_text(maneuvers)
@@ -393,5 +400,8 @@ class ScheduledSemantics:
         self.calls += 1
         self.clock.commit(ctx.step, reuse)
         self._last, self._previous = feature, nav.commands_of(maneuvers)
-        self.records.append(StepRecord(ctx.step, True, reuse, complexity, factors, ms, text))
-        return feature
+        return self._record(feature, StepRecord(ctx.step, True, reuse, complexity, factors, ms, text))
+
+    def _record(self, feature: Tensor, record: StepRecord) -> SemanticStep:
+        self.records.append(record)
+        return SemanticStep(feature, record)
