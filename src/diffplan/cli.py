@@ -253,6 +253,9 @@ def _experiment_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-scenarios", type=int, default=None,
                    help="limit the test split (round-robin over scenario types; default: all, 2 with --quick)")
     p.add_argument("--quick", action="store_true", help="a tiny smoke configuration: 1 epoch, 2 scenarios of 6 s")
+    p.add_argument("--steps", type=int, default=None,
+                   help="train every row for exactly N optimizer steps, whatever the size of its data (e.g. the "
+                        "generalisation table's groups; default: the profile's epochs)")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func="diffplan.commands.experiment:experiment_cmd")
 

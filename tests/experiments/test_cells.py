@@ -12,6 +12,7 @@ from diffplan.errors import DiffplanError
 from diffplan.experiments.cells import FULL, QUICK, TABLES, Cell, DataOptions, table_cells
 from diffplan.experiments.store import digest
 from diffplan.model.semantics.scheduler import SCHEDULES
+from diffplan.training.module import TrainConfig
 
 # the paper's row labels per table, in its order (paper.tex tables); M1+Opt is ours (no paper number)
 PAPER_ROWS = {
@@ -171,3 +172,20 @@ def test_the_generalization_rows_are_m1_on_one_source_group_each() -> None:
         train = gen[group].training_overrides()
         assert train.pop("train_sources") == group
         assert train == comp["M1"].training_overrides() and gen[group].data == comp["M1"].data
+
+
+def test_a_step_budget_trains_every_row_the_same_number_of_steps_with_the_profiles_schedule() -> None:
+    """``Profile.steps``: max_steps is the budget and the epochs can never run out before it (one
+    batch per epoch at least); the warm-up is the profile's fraction of the run (1 of 10 epochs)."""
+    cells = by_variant(table_cells("generalization", 1, replace(FULL, steps=1324)))
+    for group in ("all", "urban", "motorway", "ego-logged", "sumo"):
+        train = dict(cells[group].train)
+        assert train["max_steps"] == 1324 and train["epochs"] >= 1324
+        assert train["warmup_epochs"] / train["epochs"] == pytest.approx(0.1)
+        TrainConfig.from_dict({k: v for k, v in train.items()})  # a valid training config
+    assert cells["PDM-Closed"].train == ()  # nothing trained
+    base = by_variant(table_cells("generalization", 1))
+    assert "max_steps" not in dict(base["urban"].train)  # without a budget: the profile's epochs
+    assert digest(cells["urban"].model_spec()) != digest(base["urban"].model_spec())  # not reused for each other
+    with pytest.raises(DiffplanError, match="steps -1"):
+        replace(FULL, steps=-1)

@@ -128,17 +128,21 @@ def test_the_benchmark_drops_candidates_where_the_tracked_expert_leaves_the_map(
 
 def test_generalization_end_to_end_rows_without_training_data_are_absent(sumo: Path, tmp_path: Path) -> None:
     """On SUMO data alone: M1 on every source and on the ``sumo`` group train (on the same samples,
-    as two models), PDM-Closed is the reference, and the groups the data has no training sample of
-    are absent with that reason, in the log, the table and its JSON; the heat map is written."""
+    as two models, each for the step budget of 3), PDM-Closed is the reference, and the groups the
+    data has no training sample of are absent with that reason, in the log, the table and its JSON;
+    the heat map is written."""
     out = tmp_path / "exp"
     lines: list[str] = []
-    res = run_experiment("generalization", [sumo], out, seeds=1, progress=False, log=lines.append, profile=PROFILE)
+    res = run_experiment("generalization", [sumo], out, seeds=1, progress=False, log=lines.append,
+                         profile=replace(PROFILE, steps=3))
     assert res.computed == 6  # all, sumo, PDM-Closed x 2 modes
     rows = {(r["variant"], r["mode"]): r for r in json.loads((out / "generalization.json").read_text())["rows"]}
     for group, sources in (("urban", "commonroad-sind, tafbw"), ("motorway", "commonroad-exid, commonroad-highd")):
         assert rows[(group, "reactive")]["absent"] == f"the data holds no training samples from {sources}"
         assert any(ln.startswith(f"generalization/{group}: absent") for ln in lines)
     assert rows[("sumo", "nonreactive")]["train_samples"] == rows[("all", "nonreactive")]["train_samples"]
+    assert sorted((o.cell.variant, o.model["global_step"]) for o in res.outcomes if o.model) == [
+        ("all", 3), ("all", 3), ("sumo", 3), ("sumo", 3)]  # one model per row, both modes: the budget exactly
     trained = [o for o in res.outcomes if o.cell.variant == "sumo"]
     assert trained and json.loads((Path(trained[0].model["run"]) / "config.json").read_text())["train"][
         "train_sources"] == "sumo"
@@ -147,3 +151,4 @@ def test_generalization_end_to_end_rows_without_training_data_are_absent(sumo: P
     assert "| test: sumo (1) |" in md and "absent: the data holds no training samples from nuscenes" not in md
     assert "absent: the data holds no training samples from av2-forecasting, av2-sensor, nuscenes, waymo" in md
     assert [p.name for p in res.plots] == ["generalization_heatmap.png"]
+    assert "Profile: test, 3 steps per row." in md

@@ -11,7 +11,7 @@ def experiment_cmd(args: argparse.Namespace) -> int:
     result = run_experiment(args.table, args.data, args.output, seeds=args.seeds if args.seeds is not None else
                             (1 if args.quick else 3), workers=args.workers, quick=args.quick,
                             max_scenarios=args.max_scenarios, ray_address=args.ray_address,
-                            progress=not args.no_progress)
+                            progress=not args.no_progress, steps=args.steps)
     print(result.markdown.read_text())
     plots = "".join(f"\nplot: {p}" for p in result.plots)
     print(f"table: {result.markdown}{plots}\n{result.computed} cell-modes computed, {result.reused} reused "

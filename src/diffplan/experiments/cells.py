@@ -64,7 +64,11 @@ class Profile:
     """The compute budget of a run: planner preset and training settings, LLM stage, test size.
 
     ``max_scenarios`` 0 = every scenario of the hard split; ``per_type`` is the hard split's N;
-    ``sim_steps`` the simulated steps per scenario (150 = nuPlan's 15 s; fewer only for smoke runs)."""
+    ``sim_steps`` the simulated steps per scenario (150 = nuPlan's 15 s; fewer only for smoke runs).
+    ``steps`` > 0 trains every row for exactly that many optimizer steps, however large its data
+    (as many epochs as that takes, the warm-up the same fraction of the run as ``train``'s): equal
+    budgets where rows train on data of different sizes, as the generalisation table's groups do.
+    0 trains ``train``'s epochs (a smaller group then trains fewer steps)."""
 
     name: str
     preset: str = "tiny"
@@ -76,6 +80,20 @@ class Profile:
     max_scenarios: int = 0
     per_type: int = 20
     sim_steps: int = 150
+    steps: int = 0
+
+    def __post_init__(self) -> None:
+        if self.steps < 0:
+            raise DiffplanError(f"steps {self.steps}: 0 (the profile's epochs) or more")
+
+    def training(self) -> dict[str, Any]:
+        """The training settings of a row: ``train``, with ``steps`` as its budget when set."""
+        train: dict[str, Any] = dict(self.train)
+        if self.steps:
+            # max_steps ends the run; ``steps`` epochs of at least one batch each are never fewer
+            fraction = train["warmup_epochs"] / train["epochs"]
+            train.update(epochs=self.steps, max_steps=self.steps, warmup_epochs=fraction * self.steps)
+        return train
 
 
 FULL = Profile("full")
@@ -297,7 +315,7 @@ def _learned(table: str, variant: str, seed: int, profile: Profile, modes: tuple
     """
     data = DataOptions(augment=augment, radius=radius, seed=seed if augment == "random" else 0,
                        sample_every=profile.sample_every)
-    train: dict[str, Any] = dict(profile.train)
+    train = profile.training()
     if plantf:
         from diffplan.model.config import PLANTF_OVERRIDES
 

@@ -475,15 +475,18 @@ def machine() -> dict[str, Any]:
     return {"cpu": model, "cores": os.cpu_count(), "python": platform.python_version()}
 
 
-def profile_for(quick: bool, max_scenarios: int | None = None) -> Profile:
+def profile_for(quick: bool, max_scenarios: int | None = None, steps: int | None = None) -> Profile:
     base = QUICK if quick else FULL
-    return base if max_scenarios is None else replace(base, max_scenarios=max_scenarios)
+    base = base if max_scenarios is None else replace(base, max_scenarios=max_scenarios)
+    return base if steps is None else replace(base, steps=steps)
 
 
 def run_experiment(name: str, data: Sequence[Path | str], out: Path | str, seeds: int = 3, workers: int = 1,
                    quick: bool = False, max_scenarios: int | None = None, ray_address: str | None = None,
-                   progress: bool = True, log: Log = print, profile: Profile | None = None) -> ExperimentResult:
-    """Compute (or reuse) every cell of table ``name`` and write its markdown table and plots."""
+                   progress: bool = True, log: Log = print, profile: Profile | None = None,
+                   steps: int | None = None) -> ExperimentResult:
+    """Compute (or reuse) every cell of table ``name`` and write its markdown table and plots;
+    ``steps`` trains every row for that many optimizer steps (``Profile.steps``)."""
     from diffplan.experiments import plots, tables
 
     t0 = time.perf_counter()
@@ -497,7 +500,7 @@ def run_experiment(name: str, data: Sequence[Path | str], out: Path | str, seeds
     missing = [p for p in paths if not p.exists()]
     if missing:
         raise DataError(missing[0], "--data", str(missing[0]), "does not exist")
-    prof = profile or profile_for(quick, max_scenarios)
+    prof = profile or profile_for(quick, max_scenarios, steps)
     cells = table_cells(name, seeds, prof)
     root = Path(out)
     root.mkdir(parents=True, exist_ok=True)
@@ -507,7 +510,8 @@ def run_experiment(name: str, data: Sequence[Path | str], out: Path | str, seeds
         for variant, why in absent.items():
             log(f"{name}/{variant}: absent, {why}")
         outcomes, computed = run.run([c for c in cells if c.variant not in absent])
-    info = {"profile": prof.name, "seeds": seeds, "machine": machine(), "data": [str(p) for p in paths]}
+    info = {"profile": prof.name + (f", {prof.steps} steps per row" if prof.steps else ""), "seeds": seeds,
+            "machine": machine(), "data": [str(p) for p in paths]}
     md = tables.write_table(TABLES[name], outcomes, root, info, absent)
     pngs = plots.write_plots(TABLES[name], outcomes, root, absent)
     reused = sum(o.reused for o in outcomes)
