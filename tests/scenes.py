@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
 from diffplan.scenario.datatypes import (
     AgentTracks,
     AgentType,
@@ -68,3 +69,16 @@ def road_scenario(agents: list[tuple[float, float, float, float]], steps: int = 
     return Scenario(id="road", timestamps=np.arange(steps) * 0.1, tracks=tracks, map=straight_lanes(),
                     metadata=Metadata(source="synthetic", recording="road"), traffic_lights=tl, ego_id="a0",
                     route=route, current_step=20).validate()
+
+
+class StandStill(Planner):
+    """Plans to stay where the ego is now (the tracker brakes it to a stop there)."""
+
+    name = "stand-still"
+
+    def initialize(self, init: PlannerInitialization) -> None:
+        pass
+
+    def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
+        e = inp.ego_now
+        return Trajectory(poses=np.repeat(np.stack([e.x, e.y, e.heading], -1), 80, axis=0))

@@ -2,34 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from diffplan.deploy.sil import SUCCESS_PROGRESS, outcome
 from diffplan.deploy.world_node import END_COLLISION, END_COMPLETED
-from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
 from diffplan.planning.log_replay import LogReplayPlanner
-from diffplan.scenario.datatypes import FUTURE_STEPS, Scenario
+from diffplan.scenario.datatypes import Scenario
 from diffplan.sim.simulator import SimConfig, run_scenario
-from tests.scenes import road_scenario
+from tests.scenes import StandStill, road_scenario
 
 
 def free_road() -> Scenario:
     """The ego at 10 m/s, a lead car 60 m ahead at the same speed."""
     return road_scenario([(0, 0, 0, 10.0), (60, 0, 0, 10.0)])
-
-
-class StandStill(Planner):
-    """Plans to stay where the ego is (after braking to a stop)."""
-
-    name = "stand-still"
-
-    def initialize(self, init: PlannerInitialization) -> None:
-        pass
-
-    def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
-        e = inp.ego_now
-        pose = np.array([e.x[0], e.y[0], e.heading[0]])
-        return Trajectory(poses=np.tile(pose, (FUTURE_STEPS, 1)), speeds=np.zeros(FUTURE_STEPS))
 
 
 def test_the_expert_driving_its_log_succeeds_unless_the_episode_ended_in_a_collision() -> None:

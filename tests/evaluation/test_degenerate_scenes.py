@@ -4,35 +4,24 @@ evaluation goes on with the others."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from diffplan.evaluation.planners import PlannerSpec
 from diffplan.evaluation.runner import evaluate
-from diffplan.model.config import preset
-from diffplan.model.planner_model import PlannerModel
 from diffplan.scenario.datatypes import LaneMap, Scenario
 from diffplan.sim.simulator import SimConfig
-from diffplan.training.checkpoint import save_weights
+from tests.learned_run import untrained_run
 from tests.scenes import road_scenario
-
-CFG = dataclasses.replace(preset("tiny"), dim=32, fourier_bands=8, num_modes=4)
 
 
 @pytest.fixture(scope="module")
 def learned_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    run = tmp_path_factory.mktemp("run")
-    torch.manual_seed(0)
-    save_weights(run / "model.safetensors", PlannerModel(CFG).state_dict(), CFG)
-    (run / "config.json").write_text(json.dumps({"preset": "tiny", "model": CFG.to_dict()}))
-    return run
+    return untrained_run(tmp_path_factory.mktemp("run"))
 
 
 def degenerate_scenes() -> list[Scenario]:

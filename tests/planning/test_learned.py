@@ -19,19 +19,14 @@ from diffplan.planning.learned import RECORDED_CANDIDATES, LearnedPlanner, motio
 from diffplan.sim.datatypes import VehicleParameters
 from diffplan.sim.simulator import SimConfig, run_scenario
 from diffplan.training.checkpoint import save_weights
+from tests.learned_run import CFG, untrained_run
 from tests.scenes import road_scenario
-
-CFG = dataclasses.replace(preset("tiny"), dim=32, fourier_bands=8, num_modes=4)
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A RUN directory as training leaves it (untrained weights)."""
-    run = tmp_path_factory.mktemp("run")
-    torch.manual_seed(0)
-    save_weights(run / "model.safetensors", PlannerModel(CFG).state_dict(), CFG)
-    (run / "config.json").write_text(json.dumps({"preset": "tiny", "model": CFG.to_dict()}))
-    return run
+    return untrained_run(tmp_path_factory.mktemp("run"))
 
 
 def test_subject_frame_to_world_rear_axle_by_hand() -> None:

@@ -4,7 +4,6 @@ candidates, the score formula, the option, and closed loop through the evaluator
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +15,6 @@ from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.evaluation.runner import evaluate
 from diffplan.features.batch import PlanningBatch
 from diffplan.geometry import wrap_angle
-from diffplan.model.config import preset
 from diffplan.model.planner_model import INVALID_SCORE, PlannerModel, PlannerOutput
 from diffplan.planning.interface import PlannerInput, Trajectory
 from diffplan.planning.learned import LearnedPlanner, subject_to_world
@@ -32,10 +30,9 @@ from diffplan.planning.post_pdm import (
 )
 from diffplan.scenario.datatypes import Scenario
 from diffplan.sim.simulator import SimConfig, SimWorld, history_input, run_scenario
-from diffplan.training.checkpoint import save_weights
+from tests.learned_run import CFG, untrained_run
 from tests.scenes import road_scenario
 
-CFG = dataclasses.replace(preset("tiny"), dim=32, fourier_bands=8, num_modes=4)
 T = CFG.features.future_steps
 TIME = np.arange(1, T + 1) * 0.1
 V0 = 8.0
@@ -44,11 +41,7 @@ V0 = 8.0
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A RUN directory as training leaves it (untrained weights)."""
-    run = tmp_path_factory.mktemp("run")
-    torch.manual_seed(0)
-    save_weights(run / "model.safetensors", PlannerModel(CFG).state_dict(), CFG)
-    (run / "config.json").write_text(json.dumps({"preset": "tiny", "model": CFG.to_dict()}))
-    return run
+    return untrained_run(tmp_path_factory.mktemp("run"))
 
 
 def plan(x: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:

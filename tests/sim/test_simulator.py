@@ -10,18 +10,7 @@ from diffplan.planning.interface import Planner, PlannerInitialization, PlannerI
 from diffplan.planning.log_replay import LogReplayPlanner
 from diffplan.scenario.datatypes import LightState
 from diffplan.sim.simulator import SimConfig, run_scenario
-from tests.scenes import road_scenario
-
-
-class StandStill(Planner):
-    name = "stand-still"
-
-    def initialize(self, init: PlannerInitialization) -> None:
-        pass
-
-    def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
-        e = inp.ego_now
-        return Trajectory(poses=np.repeat(np.stack([e.x, e.y, e.heading], -1), 80, axis=0))
+from tests.scenes import StandStill, road_scenario
 
 
 class Broken(Planner):
