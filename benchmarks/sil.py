@@ -52,15 +52,13 @@ from rich.table import Table
 
 from diffplan.deploy.config import DeployConfig, ScenarioLibrary
 from diffplan.deploy.sil import LlmSpec, Outcome, SilReport, SilRun, outcome, run_sil
-from diffplan.deploy.world_node import END_COLLISION, END_COMPLETED, ego_collides
+from diffplan.deploy.world_node import ego_collides
 from diffplan.errors import DataError
-from diffplan.evaluation.planners import PlannerSpec
+from diffplan.evaluation.planners import PlannerSpec, build_planner
 from diffplan.evaluation.report import wide_console
-from diffplan.evaluation.runner import evaluate_scenario
 from diffplan.evaluation.scenarios import load_scenarios
-from diffplan.metrics.collisions import collisions
 from diffplan.scenario.datatypes import DT, Scenario
-from diffplan.sim.simulator import SimConfig, SimWorld
+from diffplan.sim.simulator import SimConfig, SimWorld, run_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DIFFPLAN_DATA", str(REPO.parent / "shared" / "data")))
@@ -108,12 +106,16 @@ def closed_loop_reference(scenarios: Sequence[Scenario], planner: PlannerSpec,
     cfg = SimConfig(mode="reactive", steps=max(1, round(seconds / DT)))
     out: dict[str, Outcome | str] = {}
     for scn in scenarios:
-        _, run = evaluate_scenario(scn, planner, cfg)
+        built = build_planner(planner, scn)
+        try:
+            run = run_scenario(scn, built, cfg)
+        finally:
+            built.close()
         if run.failure:
             out[scn.id] = f"planner: {run.failure}"
             continue
-        try:  # the world node ends an episode at the first contact: so does the success rule here
-            out[scn.id] = outcome(run.log, END_COLLISION if collisions(run.log) else END_COMPLETED)
+        try:  # ended by its first contact, as the world node ends an episode
+            out[scn.id] = outcome(run.log)
         except DataError as exc:
             out[scn.id] = f"not scorable: {exc.reason}"
     return out
@@ -129,13 +131,10 @@ def compare_reference(report: SilReport, reference: dict[str, Outcome | str], co
     pairs = [(e, reference.get(e.scenario_id, "not run")) for e in report.episodes]
     scored = [(e, r) for e, r in pairs if isinstance(r, Outcome)]
     for e, r in pairs:
-        if isinstance(r, Outcome):
-            table.add_row(e.scenario_id, f"{e.score:.2f}", f"{r.score:.2f}", "yes" if e.success else "no",
-                          "yes" if r.success else "no", f"{e.progress_ratio:.2f}", f"{r.progress_ratio:.2f}",
-                          r.failure.split(":")[0] if r.failure else "")
-        else:
-            table.add_row(e.scenario_id, f"{e.score:.2f}", "-", "yes" if e.success else "no", "-",
-                          f"{e.progress_ratio:.2f}", "-", r)
+        ref = (f"{r.score:.2f}", "yes" if r.success else "no", f"{r.progress_ratio:.2f}",
+               r.failure.split(":")[0]) if isinstance(r, Outcome) else ("-", "-", "-", r)
+        table.add_row(e.scenario_id, f"{e.score:.2f}", ref[0], "yes" if e.success else "no", ref[1],
+                      f"{e.progress_ratio:.2f}", ref[2], ref[3])
     console.print(table)
     n = len(scored)
     return {

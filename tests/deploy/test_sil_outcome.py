@@ -25,6 +25,7 @@ def test_the_expert_driving_its_log_succeeds_unless_the_episode_ended_in_a_colli
     hit = outcome(log, END_COLLISION)
     assert not hit.success and hit.collided and hit.traversal_s is None
     assert hit.score == done.score  # the end only enters the verdict, not nuPlan's score
+    assert outcome(log) == done  # no end given: a log without contact ran its course
 
 
 def test_an_ego_that_stops_while_the_expert_drives_on_is_stuck_and_fails() -> None:

@@ -381,14 +381,18 @@ class Outcome:
     failure: str  #: what zeroed the score (nuPlan multiplier metrics), if anything
 
 
-def outcome(sim_log: SimulationLog, end: str) -> Outcome:
+def outcome(sim_log: SimulationLog, end: str | None = None) -> Outcome:
     """Score a log that ended with ``end`` (``END_COMPLETED``, ``END_COLLISION``, ...) and apply the
-    success rule. Raises DataError for a log the metrics cannot score (e.g. a step or two long)."""
+    success rule; ``None``: a log that ran its course, counted as ended by its first contact if it
+    has one (as the world node ends an episode). Raises DataError for a log the metrics cannot
+    score (e.g. a step or two long)."""
     from diffplan.metrics import score_log
     from diffplan.metrics.collisions import collisions
 
     score = score_log(sim_log)
     cols = collisions(sim_log)
+    if end is None:
+        end = END_COLLISION if cols else END_COMPLETED
     at_fault = any(c.at_fault for c in cols)
     ratio = score.metric_scores.get("ego_progress_along_expert_route")
     ratio = 0.0 if ratio is None else float(ratio)
