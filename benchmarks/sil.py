@@ -10,13 +10,18 @@ scenarios of 4 s and finishes in under a minute. Scenarios are chosen round robi
 types, in id order (skipping any whose ego box starts inside another agent's), so a run is
 repeatable.
 
-The reference, side by side (skipped with ``--no-reference``): the same planner on the same
+The references, side by side (skipped with ``--no-reference``): the same planner on the same
 scenarios in the in-process closed loop of ``diffplan evaluate`` (reactive agents, the same
-duration, the planner called every 0.1 s with no transport and no latency), judged by the same
-success rule (an episode with any contact counts as ended by it, as the world node ends it). Where
-the two agree, what the SIL misses is the planner's, not the deployment's. The RESULT line adds the
-reference's success rate, collision rate and score, how many verdicts agree and the largest score
-difference.
+duration), judged by the same success rule (an episode with any contact counts as ended by it, as
+the world node ends it); once at nuPlan's timing (the planner called every 0.1 s, its plan driving
+at once) and once at the SIL's ("timed": ``diffplan.sim.timing``, replanning at the planner node's
+rate, each plan driving from the step its measured median latency reaches, as the world node
+drives it), without processes or transport. Where the SIL agrees with the first, what it misses is
+the planner's, not the deployment's; where it disagrees with the first but agrees with the timed
+one, the deployment's timing is the cause, not the transport. The RESULT line adds, per
+reference, the success rate, collision rate and score, how many verdicts agree and the largest
+score difference (``reference_*``, ``success_agreement``, ``score_abs_diff_max``; ``timed_reference_*``,
+and the timing as ``timed_reference_timing`` [period, latency] in steps of 0.1 s).
 
 Then the LLM-kill fault run (skipped with ``--no-fault``): the learned planner and the LLM node
 over 8 SUMO scenarios of 8 s (chosen the same way; enough driving for the LLM node to start twice
@@ -45,6 +50,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from rich.console import Console
@@ -59,6 +65,7 @@ from diffplan.evaluation.report import wide_console
 from diffplan.evaluation.scenarios import load_scenarios
 from diffplan.scenario.datatypes import DT, Scenario
 from diffplan.sim.simulator import SimConfig, SimWorld, run_scenario
+from diffplan.sim.timing import ReplanTiming
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DIFFPLAN_DATA", str(REPO.parent / "shared" / "data")))
@@ -99,11 +106,12 @@ def sumo_data(given: Sequence[Path], tmp: Path, minutes: float) -> list[Path]:
     return [sumo_gen.generate(sumo_gen.DEFAULT_NETWORK, tmp / "sumo", minutes=minutes, seed=0)]
 
 
-def closed_loop_reference(scenarios: Sequence[Scenario], planner: PlannerSpec,
-                          seconds: float) -> dict[str, Outcome | str]:
+def closed_loop_reference(scenarios: Sequence[Scenario], planner: PlannerSpec, seconds: float,
+                          timing: ReplanTiming = ReplanTiming()) -> dict[str, Outcome | str]:
     """Scenario id -> its run in the in-process closed loop (``diffplan evaluate``'s, reactive,
-    ``seconds`` long) judged by the SIL's success rule, or the reason it could not be scored."""
-    cfg = SimConfig(mode="reactive", steps=max(1, round(seconds / DT)))
+    ``seconds`` long, at ``timing``) judged by the SIL's success rule, or the reason it could not
+    be scored."""
+    cfg = SimConfig(mode="reactive", steps=max(1, round(seconds / DT)), timing=timing)
     out: dict[str, Outcome | str] = {}
     for scn in scenarios:
         built = build_planner(planner, scn)
@@ -121,30 +129,55 @@ def closed_loop_reference(scenarios: Sequence[Scenario], planner: PlannerSpec,
     return out
 
 
-def compare_reference(report: SilReport, reference: dict[str, Outcome | str], console: Console) -> dict[str, object]:
-    """The side-by-side table and the reference's RESULT figures."""
+@dataclass(frozen=True)
+class Reference:
+    """One in-process run of the SIL's scenarios: its table label, RESULT key prefix and outcomes."""
+
+    label: str
+    prefix: str
+    outcomes: dict[str, Outcome | str]
+
+
+def compare_reference(report: SilReport, references: Sequence[Reference], console: Console) -> dict[str, object]:
+    """The side-by-side table and each reference's RESULT figures."""
     table = Table(title="SIL against the in-process closed loop (same planner, scenarios and duration)")
     table.add_column("scenario")
-    for col in ("SIL score", "ref. score", "SIL ok", "ref. ok", "SIL prog.", "ref. prog."):
-        table.add_column(col, justify="right")
-    table.add_column("ref. zeroed by")
-    pairs = [(e, reference.get(e.scenario_id, "not run")) for e in report.episodes]
-    scored = [(e, r) for e, r in pairs if isinstance(r, Outcome)]
-    for e, r in pairs:
-        ref = (f"{r.score:.2f}", "yes" if r.success else "no", f"{r.progress_ratio:.2f}",
-               r.failure.split(":")[0]) if isinstance(r, Outcome) else ("-", "-", "-", r)
-        table.add_row(e.scenario_id, f"{e.score:.2f}", ref[0], "yes" if e.success else "no", ref[1],
-                      f"{e.progress_ratio:.2f}", ref[2], ref[3])
+    table.add_column("SIL score", justify="right")
+    table.add_column("SIL ok", justify="right")
+    table.add_column("SIL prog.", justify="right")
+    for ref in references:
+        for col in ("score", "ok", "prog."):
+            table.add_column(f"{ref.label} {col}", justify="right")
+        table.add_column(f"{ref.label} zeroed by")
+    for e in report.episodes:
+        row = [e.scenario_id, f"{e.score:.2f}", "yes" if e.success else "no", f"{e.progress_ratio:.2f}"]
+        for ref in references:
+            r = ref.outcomes.get(e.scenario_id, "not run")
+            row += ([f"{r.score:.2f}", "yes" if r.success else "no", f"{r.progress_ratio:.2f}",
+                     r.failure.split(":")[0]] if isinstance(r, Outcome) else ["-", "-", "-", r])
+        table.add_row(*row)
     console.print(table)
-    n = len(scored)
-    return {
-        "reference_success_rate": sum(r.success for _, r in scored) / n if n else None,
-        "reference_collision_rate": sum(r.collided for _, r in scored) / n if n else None,
-        "reference_score": 100.0 * sum(r.score for _, r in scored) / n if n else None,
-        "reference_scored": n,
-        "success_agreement": sum(e.success == r.success for e, r in scored),
-        "score_abs_diff_max": max((abs(e.score - r.score) for e, r in scored), default=None),
-    }
+    result: dict[str, object] = {}
+    for ref in references:
+        got = [(e, ref.outcomes.get(e.scenario_id)) for e in report.episodes]
+        scored = [(e, r) for e, r in got if isinstance(r, Outcome)]
+        n = len(scored)
+        result |= {
+            f"{ref.prefix}_success_rate": sum(r.success for _, r in scored) / n if n else None,
+            f"{ref.prefix}_collision_rate": sum(r.collided for _, r in scored) / n if n else None,
+            f"{ref.prefix}_score": 100.0 * sum(r.score for _, r in scored) / n if n else None,
+            f"{ref.prefix}_scored": n,
+            f"{ref.prefix}_success_agreement": sum(e.success == r.success for e, r in scored),
+            f"{ref.prefix}_score_abs_diff_max": max((abs(e.score - r.score) for e, r in scored), default=None),
+        }
+    return result
+
+
+def sil_timing(cfg: DeployConfig, latency_ms_p50: float | None) -> ReplanTiming:
+    """The in-process timing of this SIL run: its planner and world rates, and its median plan
+    latency (stamp of the input state to the world step that first drives the plan)."""
+    latency_s = (latency_ms_p50 or 0.0) / 1e3
+    return ReplanTiming.of_deployment(cfg.world_hz, cfg.planner_hz, latency_s)
 
 
 def random_models(folder: Path) -> tuple[Path, Path]:
@@ -218,9 +251,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     report = run_sil(run, library=library, console=console)
     reference: dict[str, object] = {}
     if not args.no_reference:
-        console.print("Reference: the same scenarios in the in-process closed loop")
-        reference = compare_reference(report, closed_loop_reference(chosen, PlannerSpec(args.planner), seconds),
-                                      console)
+        timed = sil_timing(cfg, report.summary["latency_ms_p50"])
+        console.print("References: the same scenarios in the in-process closed loop, at nuPlan's timing and at the "
+                      f"SIL's ({timed.describe()})")
+        spec = PlannerSpec(args.planner)
+        refs = [Reference("ref.", "reference", closed_loop_reference(chosen, spec, seconds)),
+                Reference("timed", "timed_reference", closed_loop_reference(chosen, spec, seconds, timed))]
+        reference = compare_reference(report, refs, console)
+        # the first reference's agreement keys keep their names of before the timed one
+        reference["success_agreement"] = reference.pop("reference_success_agreement")
+        reference["score_abs_diff_max"] = reference.pop("reference_score_abs_diff_max")
+        reference["timed_reference_timing"] = [timed.period_steps, timed.latency_steps]
     fault: SilReport | None = None
     if not args.no_fault:
         ids = tuple(s.id for s in faulted)

@@ -67,6 +67,12 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", default=None, help="run directory or checkpoint of a learned planner")
     p.add_argument("--option", action="append", help="planner option KEY=VALUE (repeatable)")
     p.add_argument("--controller", choices=("lqr", "perfect"), default="lqr")
+    p.add_argument("--replan-every", type=int, default=1, metavar="STEPS",
+                   help="call the planner every STEPS steps of 0.1 s, tracking its newest plan in between "
+                        "(default 1: nuPlan's; 2: the SIL's 5 Hz planner)")
+    p.add_argument("--plan-latency", type=int, default=0, metavar="STEPS",
+                   help="a plan drives STEPS steps of 0.1 s after the state it was planned from (the SIL's "
+                        "transport and compute: 2 at about 0.2 s); default 0")
     p.add_argument("--types", nargs="+", help="only these scenario types")
     p.add_argument("--max-scenarios", type=int, default=0,
                    help="at most N scenarios, taken from each recording in turn and spread over scenario types")

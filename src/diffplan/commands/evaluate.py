@@ -15,6 +15,7 @@ from diffplan.evaluation.runner import evaluate, evaluate_scenario
 from diffplan.evaluation.scenarios import by_recording, load_scenarios, per_source, spread
 from diffplan.evaluation.split import hard_split, read_split, split_data, write_split
 from diffplan.sim.simulator import SimConfig
+from diffplan.sim.timing import ReplanTiming
 
 
 def evaluate_cmd(args: argparse.Namespace) -> int:
@@ -37,15 +38,20 @@ def evaluate_cmd(args: argparse.Namespace) -> int:
     if not scenarios:
         raise DiffplanError("no closed-loop scenarios to evaluate (check --data, --split and --types)")
     spec = PlannerSpec(args.planner, args.checkpoint, parse_options(args.option or []))
-    cfg = SimConfig(mode=args.mode, controller=args.controller)
+    try:
+        timing = ReplanTiming(args.replan_every, args.plan_latency)
+    except ValueError as exc:
+        raise DiffplanError(f"evaluate: --replan-every / --plan-latency: {exc}") from None
+    cfg = SimConfig(mode=args.mode, controller=args.controller, timing=timing)
     out: Path = args.output
     records = Recorder(out / "rollouts" if args.rollouts else None, args.mcap)
     results = evaluate(scenarios, spec, cfg, workers=args.workers, ray_address=args.ray_address,
                        on_rollout=records if records.active else None)
-    data = summary(results, args.planner, args.mode, [str(p) for p in args.data])
+    data = summary(results, args.planner, args.mode, [str(p) for p in args.data], timing)
     write_summary(out / "summary.json", data)
     lo, hi = data["score_ci95"]
-    print_tables(results, f"{args.planner} ({args.mode}): score {data['score']:.2f} "
+    at = "" if timing.is_default else f", {timing.describe()}"
+    print_tables(results, f"{args.planner} ({args.mode}{at}): score {data['score']:.2f} "
                           f"(95 % CI {lo:.2f}-{hi:.2f}) on {len(results)} scenarios", console)
     chosen = list(args.animate_ids or [])
     if args.animate:

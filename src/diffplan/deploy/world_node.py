@@ -9,7 +9,8 @@ Per scenario ("episode"):
    and waits, up to ``startup_timeout_s``, for a first trajectory; the clock starts when it comes.
 3. Every 0.1 s of wall time it steps the simulator with the newest accepted trajectory and
    publishes the new state. A held trajectory planned from iteration i is tracked from the current
-   iteration j on (its first j - i poses are dropped), however old ("stale" beyond
+   iteration j on (its first j - i poses are dropped: ``sim.timing.shift_trajectory``, the rule
+   the in-process loop follows at a ``ReplanTiming``), however old ("stale" beyond
    ``stale_trajectory_s``). Once fewer than 10 poses are left (or there never was a plan) the ego
    brakes at ``fallback_decel`` along the last planned path (straight ahead past its end).
    Trajectories from another episode, planned from an older iteration than the held one,
@@ -45,11 +46,12 @@ from diffplan.deploy import messages as msg
 from diffplan.deploy.config import DeployConfig, ScenarioLibrary, ScenarioRef
 from diffplan.deploy.dds import LATCHED_QOS, Bus
 from diffplan.geometry import box_corners, dedupe_polyline, interpolate_pose
-from diffplan.planning.interface import MIN_TRAJECTORY_STEPS, Trajectory
+from diffplan.planning.interface import Trajectory
 from diffplan.scenario.datatypes import DT, FUTURE_STEPS, AgentTracks, Scenario
 from diffplan.sim.controller import BicycleState
 from diffplan.sim.datatypes import EgoStates, SimulationLog, VehicleParameters
 from diffplan.sim.simulator import SimConfig, SimState, SimWorld, concat_tracks, ego_to_states, history_input
+from diffplan.sim.timing import shift_trajectory
 
 log = logging.getLogger("diffplan.deploy.world")
 
@@ -58,15 +60,6 @@ END_COLLISION = "collision"
 END_PLANNER_FAILED = "planner_failed"
 END_NO_PLANNER = "no_planner"
 END_STOPPED = "stopped"
-
-
-def shift_trajectory(traj: Trajectory, planned_at: int, now: int) -> Trajectory | None:
-    """The part of a plan made at iteration ``planned_at`` that lies after iteration ``now``, or
-    None when fewer than MIN_TRAJECTORY_STEPS poses are left."""
-    k = now - planned_at
-    if k < 0 or len(traj.poses) - k < MIN_TRAJECTORY_STEPS:
-        return None
-    return Trajectory(poses=traj.poses[k:], speeds=None if traj.speeds is None else traj.speeds[k:], dt=traj.dt)
 
 
 def brake_trajectory(ego: BicycleState, path: NDArray[np.float64] | None, decel: float,

@@ -17,6 +17,7 @@ from rich.table import Table
 from diffplan.evaluation.runner import ScenarioResult
 from diffplan.evaluation.stats import Interval, bootstrap_mean
 from diffplan.metrics import CLS_METRICS
+from diffplan.sim.timing import ReplanTiming
 
 SHORT = {
     "no_ego_at_fault_collisions": "Coll.",
@@ -71,7 +72,8 @@ def _ci(results: Sequence[ScenarioResult]) -> tuple[float, float]:
     return iv.low, iv.high
 
 
-def summary(results: Sequence[ScenarioResult], planner: str, mode: str, data: Sequence[str]) -> dict[str, Any]:
+def summary(results: Sequence[ScenarioResult], planner: str, mode: str, data: Sequence[str],
+            timing: ReplanTiming = ReplanTiming()) -> dict[str, Any]:
     def clean(v: Any) -> Any:
         return None if isinstance(v, float) and math.isnan(v) else v
 
@@ -80,6 +82,7 @@ def summary(results: Sequence[ScenarioResult], planner: str, mode: str, data: Se
     return {
         "planner": planner,
         "mode": mode,
+        "timing": asdict(timing),
         "data": list(data),
         "score": clean(score(results)),
         "score_ci95": [clean(ci.low), clean(ci.high)],

@@ -315,6 +315,7 @@ class _Run:
             how += f"; limited to {len(chosen)} (round-robin over types)"
         ids = sorted(s.id for s in chosen)
         sim = json.loads(json.dumps(asdict(SimConfig(steps=self.profile.sim_steps)), default=str))
+        del sim["timing"]  # experiments always run at nuPlan's timing; results stored before it keep their keys
         spec = {"inputs": self.inputs, "scenario_ids": ids, "sim": sim | {"mode": None}, "protocol": PROTOCOL_VERSION}
         path = self.out / "benchmark" / "test_split.json"
         path.parent.mkdir(parents=True, exist_ok=True)

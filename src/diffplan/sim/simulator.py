@@ -3,7 +3,8 @@
 ``SimWorld`` holds what does not change during a run (scenario, mode, vehicle, reactive paths);
 ``SimState`` is everything that does; ``SimWorld.step(state, trajectory)`` is pure and
 deterministic: state in, new state out. ``run_scenario`` drives a planner through it and returns
-the ``SimulationLog`` every metric reads.
+the ``SimulationLog`` every metric reads; ``SimConfig.timing`` (``diffplan.sim.timing``) runs it at a
+deployment's replanning rate and plan latency instead of nuPlan's planner-every-step.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from diffplan.scenario.datatypes import DT, HISTORY_STEPS, SIM_STEPS, AgentTrack
 from diffplan.sim.controller import BicycleConfig, BicycleState, LQRConfig, track_step
 from diffplan.sim.datatypes import EgoStates, Mode, SimulationLog, VehicleParameters
 from diffplan.sim.reactive import ACTIVE, ReactiveConfig, ReactiveState, ReactiveWorld
+from diffplan.sim.timing import ReplanTiming, shift_trajectory
 
 Controller = Literal["lqr", "perfect"]
 
@@ -45,6 +47,8 @@ class SimConfig:
     lqr: LQRConfig = field(default_factory=LQRConfig)
     bicycle: BicycleConfig = field(default_factory=BicycleConfig)
     reactive: ReactiveConfig = field(default_factory=ReactiveConfig)
+    #: when the planner is called and when its plans drive (default: every step, at once)
+    timing: ReplanTiming = field(default_factory=ReplanTiming)
 
 
 @dataclass(frozen=True, eq=False)
@@ -212,25 +216,42 @@ def history_input(world: SimWorld, states: list[SimState], observations: list[Ag
 
 def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfig()) -> RunResult:
     """Simulate one scenario closed loop. A planner that raises or returns an unusable trajectory
-    ends the run; the log then holds the steps up to the failure and ``failure`` says why."""
+    ends the run; the log then holds the steps up to the failure and ``failure`` says why.
+
+    At ``cfg.timing`` the planner is called only at its replanning steps, and every step executes
+    the newest plan whose latency has passed, shifted to that step (``RunResult.plans`` holds those
+    executed parts, ``planner_ms`` one time per call)."""
     world = SimWorld(scenario, cfg)
+    timing = cfg.timing
     planner.initialize(world.initialization())
     states = [world.initial_state()]
     observations = [world.observe(states[0])]
     times: list[float] = []
     plans: list[Trajectory] = []
+    pending: list[tuple[int, Trajectory]] = []  # (planned at, plan), oldest first
+    held: tuple[int, Trajectory] | None = None
     failure = ""
-    for _ in range(world.steps):
-        inp = history_input(world, states, observations)
-        t0 = time.perf_counter()
-        try:
-            traj = planner.compute_trajectory(inp).validate()
-        except PlannerError as exc:
-            failure = f"planner returned an unusable trajectory at t={inp.time_s:.1f} s: {exc}"
-        except Exception as exc:  # a planner bug must not end the evaluation of other scenarios
-            failure = f"planner raised {type(exc).__name__} at t={inp.time_s:.1f} s: {exc}"
-        times.append((time.perf_counter() - t0) * 1e3)
-        if failure:
+    for j in range(world.steps):
+        if timing.replans_at(j):
+            inp = history_input(world, states, observations)
+            t0 = time.perf_counter()
+            try:
+                pending.append((j, planner.compute_trajectory(inp).validate()))
+            except PlannerError as exc:
+                failure = f"planner returned an unusable trajectory at t={inp.time_s:.1f} s: {exc}"
+            except Exception as exc:  # a planner bug must not end the evaluation of other scenarios
+                failure = f"planner raised {type(exc).__name__} at t={inp.time_s:.1f} s: {exc}"
+            times.append((time.perf_counter() - t0) * 1e3)
+            if failure:
+                break
+        # the first plan drives at once (a deployed world waits for it); later ones after their latency
+        while pending and (held is None or pending[0][0] + timing.latency_steps <= j):
+            held = pending.pop(0)
+        assert held is not None  # step 0 always plans
+        traj = shift_trajectory(held[1], held[0], j)
+        if traj is None:
+            failure = (f"the plan made at t={held[0] * DT:.1f} s ran out at t={j * DT:.1f} s before a newer one "
+                       f"drove ({timing.describe()})")
             break
         plans.append(traj)
         states.append(world.step(states[-1], traj))
