@@ -49,7 +49,7 @@ import signal
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -117,10 +117,9 @@ class SilRun:
 
 
 @dataclass(frozen=True)
-class EpisodeResult:
-    scenario_id: str
-    end: str
-    detail: str
+class Outcome:
+    """What an episode's log scores, by the success rule of the module docstring."""
+
     score: float
     success: bool
     collided: bool
@@ -128,6 +127,16 @@ class EpisodeResult:
     stuck: bool
     progress_ratio: float
     traversal_s: float | None
+    failure: str  #: what zeroed the score (nuPlan multiplier metrics), if anything
+
+
+@dataclass(frozen=True)
+class EpisodeResult(Outcome):
+    """An episode's outcome and its runtime figures from the world node."""
+
+    scenario_id: str
+    end: str
+    detail: str
     sim_s: float
     wall_s: float
     trajectories: int
@@ -137,7 +146,6 @@ class EpisodeResult:
     late_ticks: int
     latency_ms: tuple[float, ...]
     rejected: dict[str, int]
-    failure: str = ""  #: what zeroed the score (nuPlan multiplier metrics), if anything
 
     @property
     def planner_hz(self) -> float:
@@ -367,20 +375,6 @@ def _traversal_s(sim_log: SimulationLog) -> float | None:
     return float(sim_log.timestamps[reached[0]]) if len(reached) else None
 
 
-@dataclass(frozen=True)
-class Outcome:
-    """What an episode's log scores, by the success rule of the module docstring."""
-
-    score: float
-    success: bool
-    collided: bool
-    at_fault: bool
-    stuck: bool
-    progress_ratio: float
-    traversal_s: float | None
-    failure: str  #: what zeroed the score (nuPlan multiplier metrics), if anything
-
-
 def outcome(sim_log: SimulationLog, end: str | None = None) -> Outcome:
     """Score a log that ended with ``end`` (``END_COMPLETED``, ``END_COLLISION``, ...) and apply the
     success rule; ``None``: a log that ran its course, counted as ended by its first contact if it
@@ -405,29 +399,20 @@ def outcome(sim_log: SimulationLog, end: str | None = None) -> Outcome:
 
 def judge(sim_log: SimulationLog, rec: dict[str, Any]) -> EpisodeResult:
     """Score one episode and apply the success rule (see the module docstring)."""
+    detail = rec.get("detail", "")
     try:
         o = outcome(sim_log, rec["end"])
     except DataError as exc:  # e.g. an episode that ended after a step or two cannot be filtered for comfort
-        return _unscored(sim_log, rec, f"not scorable: {exc.reason}")
+        why = f"not scorable: {exc.reason}"
+        detail = "; ".join(x for x in (detail, why) if x)
+        o = Outcome(score=0.0, success=False, collided=rec["end"] == END_COLLISION, at_fault=False, stuck=False,
+                    progress_ratio=0.0, traversal_s=None, failure=why)
     return EpisodeResult(
-        scenario_id=rec["scenario_id"], end=rec["end"], detail=rec.get("detail", ""), score=o.score,
-        success=o.success, collided=o.collided, at_fault=o.at_fault, stuck=o.stuck,
-        progress_ratio=o.progress_ratio, traversal_s=o.traversal_s,
+        **asdict(o), scenario_id=rec["scenario_id"], end=rec["end"], detail=detail,
         sim_s=float(sim_log.timestamps[-1]), wall_s=float(rec["wall_s"]), trajectories=int(rec["trajectories"]),
         planner_sessions=int(rec["planner_sessions"]), stale_steps=int(rec["stale_steps"]),
         fallback_steps=int(rec["fallback_steps"]), late_ticks=int(rec["late_ticks"]),
-        latency_ms=tuple(rec["latency_ms"]), rejected=dict(rec["rejected"]), failure=o.failure)
-
-
-def _unscored(sim_log: SimulationLog, rec: dict[str, Any], why: str) -> EpisodeResult:
-    detail = "; ".join(x for x in (rec.get("detail", ""), why) if x)
-    return EpisodeResult(
-        scenario_id=rec["scenario_id"], end=rec["end"], detail=detail, score=0.0, success=False,
-        collided=rec["end"] == "collision", at_fault=False, stuck=False, progress_ratio=0.0, traversal_s=None,
-        sim_s=float(sim_log.timestamps[-1]), wall_s=float(rec["wall_s"]), trajectories=int(rec["trajectories"]),
-        planner_sessions=int(rec["planner_sessions"]), stale_steps=int(rec["stale_steps"]),
-        fallback_steps=int(rec["fallback_steps"]), late_ticks=int(rec["late_ticks"]),
-        latency_ms=tuple(rec["latency_ms"]), rejected=dict(rec["rejected"]), failure=why)
+        latency_ms=tuple(rec["latency_ms"]), rejected=dict(rec["rejected"]))
 
 
 def _pct(values: Sequence[float], q: float) -> float | None:
