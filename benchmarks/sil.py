@@ -1,6 +1,7 @@
 """Software-in-the-loop benchmark: world, planner and LLM nodes as processes over Cyclone DDS, in real time.
 
-    python benchmarks/sil.py [--quick] [--planner pdm-closed] [--data DIR ...] [--out DIR] [--no-fault] [--no-reference]
+    python benchmarks/sil.py [--quick] [--planner pdm-closed] [--checkpoint RUN] [--option K=V ...]
+                             [--data DIR ...] [--out DIR] [--no-fault] [--no-reference]
 
 Scenarios: SUMO's default data (generated into a temporary folder unless ``--data`` is given:
 2 simulated minutes of the default network, 1 with ``--quick``), with
@@ -60,7 +61,7 @@ from diffplan.deploy.config import DeployConfig, ScenarioLibrary
 from diffplan.deploy.sil import LlmSpec, Outcome, SilReport, SilRun, outcome, run_sil
 from diffplan.deploy.world_node import ego_collides
 from diffplan.errors import DataError
-from diffplan.evaluation.planners import PlannerSpec, build_planner
+from diffplan.evaluation.planners import PlannerSpec, build_planner, parse_options
 from diffplan.evaluation.report import wide_console
 from diffplan.evaluation.scenarios import load_scenarios
 from diffplan.scenario.datatypes import DT, Scenario
@@ -218,6 +219,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="3 SUMO scenarios of 4 s (under a minute)")
     p.add_argument("--planner", default="pdm-closed")
+    p.add_argument("--checkpoint", default=None, help="run directory of a learned planner")
+    p.add_argument("--option", action="append", default=[], help="planner option KEY=VALUE (repeatable)")
     p.add_argument("--data", type=Path, nargs="*", default=[], help="SUMO data (default: generate it)")
     p.add_argument("--no-real", action="store_true", help="SUMO data only")
     p.add_argument("--out", type=Path, default=None)
@@ -244,9 +247,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     library.add(data, None, chosen + faulted)  # already loaded here: scored without loading again
     seconds = 4.0 if args.quick else 15.0
     cfg = DeployConfig(namespace=f"bench_{secrets.token_hex(4)}")
-    run = SilRun(data=data, scenario_ids=tuple(s.id for s in chosen), planner=PlannerSpec(args.planner), out_dir=out,
+    spec = PlannerSpec(args.planner, args.checkpoint, parse_options(args.option))
+    label = "".join(f" {x}" for x in ([args.checkpoint] if args.checkpoint else []) + args.option)
+    run = SilRun(data=data, scenario_ids=tuple(s.id for s in chosen), planner=spec, out_dir=out,
                  seconds=seconds, deploy=cfg)
-    console.print(f"SIL benchmark: {len(chosen)} scenarios x {seconds:g} s, planner {args.planner}, "
+    console.print(f"SIL benchmark: {len(chosen)} scenarios x {seconds:g} s, planner {args.planner}{label}, "
                   f"{platform.machine()} {os.cpu_count()} cores, load {os.getloadavg()[0]:.1f}; output {out}")
     report = run_sil(run, library=library, console=console)
     reference: dict[str, object] = {}
@@ -254,7 +259,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         timed = sil_timing(cfg, report.summary["latency_ms_p50"])
         console.print("References: the same scenarios in the in-process closed loop, at nuPlan's timing and at the "
                       f"SIL's ({timed.describe()})")
-        spec = PlannerSpec(args.planner)
         refs = [Reference("ref.", "reference", closed_loop_reference(chosen, spec, seconds)),
                 Reference("timed", "timed_reference", closed_loop_reference(chosen, spec, seconds, timed))]
         reference = compare_reference(report, refs, console)
@@ -272,7 +276,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     keys = ("success_rate", "collision_rate", "at_fault_collision_rate", "mean_traversal_s", "planner_hz",
             "deadline_misses", "planner_ticks", "latency_ms_p50", "latency_ms_p90", "latency_ms_p99", "latency_ms_max",
             "planner_compute_ms_p50", "realtime_factor", "late_world_ticks", "score", "num_scenarios")
-    result = {k: s[k] for k in keys} | {"planner": args.planner, "seconds_per_scenario": seconds,
+    result = {k: s[k] for k in keys} | {"planner": args.planner, "checkpoint": args.checkpoint,
+                                        "planner_options": dict(spec.options), "seconds_per_scenario": seconds,
                                         "launch_failure": s["launch_failure"], "llm_kill_recovered": None}
     result |= reference
     ok = report.launch.ok
