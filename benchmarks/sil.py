@@ -16,13 +16,13 @@ scenarios in the in-process closed loop of ``diffplan evaluate`` (reactive agent
 duration), judged by the same success rule (an episode with any contact counts as ended by it, as
 the world node ends it); once at nuPlan's timing (the planner called every 0.1 s, its plan driving
 at once) and once at the SIL's ("timed": ``diffplan.sim.timing``, replanning at the planner node's
-rate, each plan driving from the step its measured median latency reaches, as the world node
-drives it), without processes or transport. Where the SIL agrees with the first, what it misses is
+rate, each plan driving from the step that its episode's measured median latency reaches, as the
+world node drives it), without processes or transport. Where the SIL agrees with the first, what it misses is
 the planner's, not the deployment's; where it disagrees with the first but agrees with the timed
 one, the deployment's timing is the cause, not the transport. The RESULT line adds, per
 reference, the success rate, collision rate and score, how many verdicts agree and the largest
 score difference (``reference_*``, ``success_agreement``, ``score_abs_diff_max``; ``timed_reference_*``,
-and the timing as ``timed_reference_timing`` [period, latency] in steps of 0.1 s).
+and ``timed_reference_latency_steps``: how many episodes drove their plans how many steps late).
 
 Then the LLM-kill fault run (skipped with ``--no-fault``): the learned planner and the LLM node
 over 8 SUMO scenarios of 8 s (chosen the same way; enough driving for the LLM node to start twice
@@ -50,10 +50,12 @@ import secrets
 import sys
 import tempfile
 import time
-from collections.abc import Sequence
+from collections import Counter
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -108,13 +110,15 @@ def sumo_data(given: Sequence[Path], tmp: Path, minutes: float) -> list[Path]:
 
 
 def closed_loop_reference(scenarios: Sequence[Scenario], planner: PlannerSpec, seconds: float,
-                          timing: ReplanTiming = ReplanTiming()) -> dict[str, Outcome | str]:
+                          timings: Mapping[str, ReplanTiming] | None = None) -> dict[str, Outcome | str]:
     """Scenario id -> its run in the in-process closed loop (``diffplan evaluate``'s, reactive,
-    ``seconds`` long, at ``timing``) judged by the SIL's success rule, or the reason it could not
-    be scored."""
-    cfg = SimConfig(mode="reactive", steps=max(1, round(seconds / DT)), timing=timing)
+    ``seconds`` long, at the scenario's timing in ``timings``, nuPlan's without one) judged by the
+    SIL's success rule, or the reason it could not be scored."""
+    steps = max(1, round(seconds / DT))
     out: dict[str, Outcome | str] = {}
     for scn in scenarios:
+        timing = (timings or {}).get(scn.id, ReplanTiming())
+        cfg = SimConfig(mode="reactive", steps=steps, timing=timing)
         built = build_planner(planner, scn)
         try:
             run = run_scenario(scn, built, cfg)
@@ -174,11 +178,16 @@ def compare_reference(report: SilReport, references: Sequence[Reference], consol
     return result
 
 
-def sil_timing(cfg: DeployConfig, latency_ms_p50: float | None) -> ReplanTiming:
-    """The in-process timing of this SIL run: its planner and world rates, and its median plan
-    latency (stamp of the input state to the world step that first drives the plan)."""
-    latency_s = (latency_ms_p50 or 0.0) / 1e3
-    return ReplanTiming.of_deployment(cfg.world_hz, cfg.planner_hz, latency_s)
+def sil_timings(cfg: DeployConfig, report: SilReport) -> dict[str, ReplanTiming]:
+    """Scenario id -> the in-process timing of its SIL episode: the planner and world rates, and
+    the episode's median plan latency (stamp of the input state to the world step that first drives
+    the plan). The planner's 5 Hz ticks fall at a phase of the world's 10 Hz ones that differs from
+    episode to episode, so one episode's plans drive one step late and another's two."""
+    out = {}
+    for e in report.episodes:
+        latency_s = float(np.median(e.latency_ms)) / 1e3 if e.latency_ms else 0.0
+        out[e.scenario_id] = ReplanTiming.of_deployment(cfg.world_hz, cfg.planner_hz, latency_s)
+    return out
 
 
 def random_models(folder: Path) -> tuple[Path, Path]:
@@ -256,16 +265,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     report = run_sil(run, library=library, console=console)
     reference: dict[str, object] = {}
     if not args.no_reference:
-        timed = sil_timing(cfg, report.summary["latency_ms_p50"])
+        timed = sil_timings(cfg, report)
+        steps = Counter(t.latency_steps for t in timed.values())
         console.print("References: the same scenarios in the in-process closed loop, at nuPlan's timing and at the "
-                      f"SIL's ({timed.describe()})")
+                      f"SIL's (every {cfg.world_hz / cfg.planner_hz:g} steps, each episode's median latency: "
+                      + ", ".join(f"{n} x {k} step(s)" for k, n in sorted(steps.items())) + ")")
         refs = [Reference("ref.", "reference", closed_loop_reference(chosen, spec, seconds)),
                 Reference("timed", "timed_reference", closed_loop_reference(chosen, spec, seconds, timed))]
         reference = compare_reference(report, refs, console)
         # the first reference's agreement keys keep their names of before the timed one
         reference["success_agreement"] = reference.pop("reference_success_agreement")
         reference["score_abs_diff_max"] = reference.pop("reference_score_abs_diff_max")
-        reference["timed_reference_timing"] = [timed.period_steps, timed.latency_steps]
+        reference["timed_reference_latency_steps"] = {str(k): n for k, n in sorted(steps.items())}
     fault: SilReport | None = None
     if not args.no_fault:
         ids = tuple(s.id for s in faulted)
