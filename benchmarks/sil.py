@@ -182,7 +182,8 @@ def sil_timings(cfg: DeployConfig, report: SilReport) -> dict[str, ReplanTiming]
     """Scenario id -> the in-process timing of its SIL episode: the planner and world rates, and
     the episode's median plan latency (stamp of the input state to the world step that first drives
     the plan). The planner's 5 Hz ticks fall at a phase of the world's 10 Hz ones that differs from
-    episode to episode, so one episode's plans drive one step late and another's two."""
+    episode to episode, so one episode's plans drive from their own step (about 95 ms) and another's
+    one step later (about 195 ms)."""
     out = {}
     for e in report.episodes:
         latency_s = float(np.median(e.latency_ms)) / 1e3 if e.latency_ms else 0.0

@@ -101,9 +101,12 @@ def test_shift_keeps_the_candidates_and_drops_what_was_timed_to_the_planning_ste
 
 
 def test_timing_of_a_deployment() -> None:
-    assert ReplanTiming.of_deployment(10.0, 5.0, 0.175) == ReplanTiming(2, 2)  # the SIL's p50 latency
-    assert ReplanTiming.of_deployment(10.0, 5.0, 0.2) == ReplanTiming(2, 2)
-    assert ReplanTiming.of_deployment(10.0, 5.0, 0.21) == ReplanTiming(2, 3)
+    # the world node's latency runs from a state's publication, right after the tick that made it,
+    # to the tick that first drives the plan: just under one tick drives the plan from its own step
+    assert ReplanTiming.of_deployment(10.0, 5.0, 0.095) == ReplanTiming(2, 0)
+    assert ReplanTiming.of_deployment(10.0, 5.0, 0.195) == ReplanTiming(2, 1)
+    assert ReplanTiming.of_deployment(10.0, 5.0, 0.2) == ReplanTiming(2, 1)
+    assert ReplanTiming.of_deployment(10.0, 5.0, 0.278) == ReplanTiming(2, 2)
     assert ReplanTiming.of_deployment(10.0, 10.0, 0.0) == ReplanTiming()
     with pytest.raises(ValueError, match="latency_s nan"):
         ReplanTiming.of_deployment(10.0, 5.0, float("nan"))

@@ -54,14 +54,17 @@ class ReplanTiming:
     @classmethod
     def of_deployment(cls, world_hz: float, planner_hz: float, latency_s: float) -> ReplanTiming:
         """The timing of a world at ``world_hz`` (one simulation step per tick) and a planner at
-        ``planner_hz`` whose plans arrive ``latency_s`` after their input: a plan from step i is
-        first used at the first tick at or after it arrives."""
+        ``planner_hz``, from a plan latency as the world node measures it: from the publication of
+        the input state to the tick that first drives the plan. The world publishes the state of
+        step i right after the tick that computed it, so a plan that arrives before the next tick
+        drives from step i itself (latency just under one tick: M = 0); one that misses it drives
+        from step i + 1 (just under two ticks: M = 1), and so on."""
         if not (world_hz > 0 and planner_hz > 0 and math.isfinite(latency_s) and latency_s >= 0):
             raise ValueError(f"world_hz {world_hz}, planner_hz {planner_hz} and latency_s {latency_s}: "
                              "rates must be > 0 and the latency finite and >= 0")
         tick = 1.0 / world_hz
         return cls(period_steps=max(1, round(world_hz / planner_hz)),
-                   latency_steps=math.ceil(latency_s / tick - 1e-9))
+                   latency_steps=max(0, math.ceil(latency_s / tick - 1e-9) - 1))
 
 
 def shift_trajectory(traj: Trajectory, planned_at: int, now: int) -> Trajectory | None:
