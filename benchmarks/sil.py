@@ -15,14 +15,16 @@ The references, side by side (skipped with ``--no-reference``): the same planner
 scenarios in the in-process closed loop of ``diffplan evaluate`` (reactive agents, the same
 duration), judged by the same success rule (an episode with any contact counts as ended by it, as
 the world node ends it); once at nuPlan's timing (the planner called every 0.1 s, its plan driving
-at once) and once at the SIL's ("timed": ``diffplan.sim.timing``, replanning at the planner node's
-rate, each plan driving from the step that its episode's measured median latency reaches, as the
-world node drives it), without processes or transport. Where the SIL agrees with the first, what it misses is
-the planner's, not the deployment's; where it disagrees with the first but agrees with the timed
-one, the deployment's timing is the cause, not the transport. The RESULT line adds, per
-reference, the success rate, collision rate and score, how many verdicts agree and the largest
-score difference (``reference_*``, ``success_agreement``, ``score_abs_diff_max``; ``timed_reference_*``,
-and ``timed_reference_latency_steps``: how many episodes drove their plans how many steps late).
+at once) and once at the SIL's ("timed": ``diffplan.sim.timing.PlanSchedule``, the episode's own
+record replayed: each plan made from the step the planner node read and driving from the step the
+world node first drove it, shifted as the world shifts it; past the episode's last plan, its
+planner rate and median latency), without processes or transport. Where the SIL agrees with the
+first, what it misses is the planner's, not the deployment's; where it disagrees with the first but
+agrees with the timed one, the deployment's timing is the cause, not the transport. The RESULT
+line adds, per reference, the success rate, collision rate and score, how many verdicts agree and
+the largest score difference (``reference_*``, ``success_agreement``, ``score_abs_diff_max``;
+``timed_reference_*``, and ``timed_reference_latency_steps``: how many of the SIL's plans first drove
+how many steps after the step they were planned from).
 
 Then the LLM-kill fault run (skipped with ``--no-fault``): the learned planner and the LLM node
 over 8 SUMO scenarios of 8 s (chosen the same way; enough driving for the LLM node to start twice
@@ -68,7 +70,7 @@ from diffplan.evaluation.report import wide_console
 from diffplan.evaluation.scenarios import load_scenarios
 from diffplan.scenario.datatypes import DT, Scenario
 from diffplan.sim.simulator import SimConfig, SimWorld, run_scenario
-from diffplan.sim.timing import ReplanTiming
+from diffplan.sim.timing import PlanSchedule, ReplanTiming, Timing
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("DIFFPLAN_DATA", str(REPO.parent / "shared" / "data")))
@@ -110,7 +112,7 @@ def sumo_data(given: Sequence[Path], tmp: Path, minutes: float) -> list[Path]:
 
 
 def closed_loop_reference(scenarios: Sequence[Scenario], planner: PlannerSpec, seconds: float,
-                          timings: Mapping[str, ReplanTiming] | None = None) -> dict[str, Outcome | str]:
+                          timings: Mapping[str, Timing] | None = None) -> dict[str, Outcome | str]:
     """Scenario id -> its run in the in-process closed loop (``diffplan evaluate``'s, reactive,
     ``seconds`` long, at the scenario's timing in ``timings``, nuPlan's without one) judged by the
     SIL's success rule, or the reason it could not be scored."""
@@ -178,16 +180,21 @@ def compare_reference(report: SilReport, references: Sequence[Reference], consol
     return result
 
 
-def sil_timings(cfg: DeployConfig, report: SilReport) -> dict[str, ReplanTiming]:
-    """Scenario id -> the in-process timing of its SIL episode: the planner and world rates, and
-    the episode's median plan latency (stamp of the input state to the world step that first drives
-    the plan). The planner's 5 Hz ticks fall at a phase of the world's 10 Hz ones that differs from
-    episode to episode, so one episode's plans drive from their own step (about 95 ms) and another's
-    one step later (about 195 ms)."""
-    out = {}
+def sil_timings(cfg: DeployConfig, report: SilReport, console: Console) -> dict[str, Timing]:
+    """Scenario id -> the in-process timing of its SIL episode: the world node's record of each plan
+    (the step it was made from, the step it first drove) replayed, and past the last recorded plan
+    the planner and world rates with the episode's median plan latency. The planner's 5 Hz ticks
+    fall at a phase of the world's 10 Hz ones that differs from episode to episode and drifts
+    within one, so one plan drives from its own step (about 95 ms) and another one step later."""
+    out: dict[str, Timing] = {}
     for e in report.episodes:
         latency_s = float(np.median(e.latency_ms)) / 1e3 if e.latency_ms else 0.0
-        out[e.scenario_id] = ReplanTiming.of_deployment(cfg.world_hz, cfg.planner_hz, latency_s)
+        then = ReplanTiming.of_deployment(cfg.world_hz, cfg.planner_hz, latency_s)
+        try:
+            out[e.scenario_id] = PlanSchedule.from_record(e.plan_steps, then)
+        except ValueError as exc:  # e.g. an episode that ended before its first plan drove
+            console.print(f"{e.scenario_id}: no usable plan record ({exc}); timed at {then.describe()}")
+            out[e.scenario_id] = then
     return out
 
 
@@ -266,10 +273,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     report = run_sil(run, library=library, console=console)
     reference: dict[str, object] = {}
     if not args.no_reference:
-        timed = sil_timings(cfg, report)
-        steps = Counter(t.latency_steps for t in timed.values())
+        timed = sil_timings(cfg, report, console)
+        steps = Counter(d for t in timed.values() if isinstance(t, PlanSchedule) for d in t.delays())
         console.print("References: the same scenarios in the in-process closed loop, at nuPlan's timing and at the "
-                      f"SIL's (every {cfg.world_hz / cfg.planner_hz:g} steps, each episode's median latency: "
+                      "SIL's (each episode's plans made and driven at the steps the world node recorded; plans "
+                      "driving after their input step: "
                       + ", ".join(f"{n} x {k} step(s)" for k, n in sorted(steps.items())) + ")")
         refs = [Reference("ref.", "reference", closed_loop_reference(chosen, spec, seconds)),
                 Reference("timed", "timed_reference", closed_loop_reference(chosen, spec, seconds, timed))]

@@ -19,6 +19,7 @@ from diffplan.deploy.dds import LATCHED_QOS, Bus, Outbox
 from diffplan.planning.interface import PlannerInput, Trajectory
 from diffplan.planning.log_replay import LogReplayPlanner
 from diffplan.scenario.datatypes import AgentTracks
+from diffplan.sim.timing import PlanSchedule
 from tests.deploy.conftest import free_road
 from tests.deploy.fakes import FakeWorld, log_replay_inputs, start_node, wait_for
 
@@ -187,6 +188,12 @@ def test_world_node_ignores_bad_trajectories_and_keeps_10_hz(
     (rec,) = json.loads((out_dir / "world_results.json").read_text())
     assert rec["end"] == "completed" and rec["steps"] == 30, rec
     assert rec["fallback_steps"] == 0 and rec["planner_sessions"] == 1
+    # its record of the accepted plans: the step each was made from (the even ones sent, none of the
+    # refused) and the step it first drove (at once or a tick or two later, or -1: replaced before it drove)
+    made = [a for a, _ in rec["plan_steps"]]
+    assert made == sorted(set(made)) and set(made) <= set(range(0, 30, 2)) and made[0] == 0, rec["plan_steps"]
+    assert all(d == -1 or a <= d <= a + 3 for a, d in rec["plan_steps"]), rec["plan_steps"]
+    assert PlanSchedule.from_record(rec["plan_steps"]).plans[0] == (0, 0)
     rej = rec["rejected"]
     assert rej["duplicate"] >= 1 and rej["out_of_order"] >= 1 and rej["late"] >= 1, rej
     assert rej["other_episode"] >= 1 and rej["invalid"] >= 3, rej

@@ -13,7 +13,7 @@ import pytest
 from diffplan.planning.interface import Planner, PlannerInitialization, PlannerInput, Trajectory
 from diffplan.scenario.datatypes import Scenario
 from diffplan.sim.simulator import SimConfig, run_scenario
-from diffplan.sim.timing import ReplanTiming, shift_trajectory
+from diffplan.sim.timing import PlanSchedule, ReplanTiming, shift_trajectory
 from tests.scenes import road_scenario
 
 K = 80
@@ -139,3 +139,58 @@ def test_evaluate_at_the_sils_timing_records_it_and_refuses_a_bad_one(tmp_path: 
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["timing"] == {"period_steps": 2, "latency_steps": 2} and s["num_scenarios"] >= 1
     assert "replanning every 0.2 s" in ok.stdout
+
+
+def marks(run_plans: tuple[Trajectory, ...]) -> list[tuple[int, int]]:
+    """(the step each executed plan was made at, how far it was shifted), per step (see ``Marked``)."""
+    out = []
+    for plan in run_plans:
+        assert plan.speeds is not None
+        out.append((int(np.rint(plan.speeds[0])), int(np.rint((plan.speeds[0] % 1) * 1000))))
+    return out
+
+
+def test_a_recorded_schedule_replays_each_plan_from_its_own_step_and_goes_on_at_its_rate() -> None:
+    # a deployed episode's record: plans from steps 0, 2, 3 (replaced by 5's before it drove), 5 and 8,
+    # driving from 0, 3, -, 5 and 10; past step 8 the rate and median latency: every 2 steps, 1 late
+    sched = PlanSchedule(((0, 0), (2, 3), (3, None), (5, 5), (8, 10)), then=ReplanTiming(2, 1))
+    planner = Marked()
+    run = run_scenario(scene(), planner, SimConfig(steps=16, timing=sched))
+    assert not run.failure
+    assert planner.calls == [0, 2, 3, 5, 8, 10, 12, 14]  # the plan of step 3 is made, though it never drives
+    # by hand: step j drives the newest plan whose drive step is <= j, shifted by j - its step
+    made_for = [0, 0, 0, 2, 2, 5, 5, 5, 5, 5, 8, 10, 10, 12, 12, 14]
+    assert marks(run.plans) == [(i, j - i) for j, i in enumerate(made_for)]
+    assert "5 plans to t=0.8 s, driving 0.0-0.2 s after their input" in sched.describe()
+
+
+def test_a_regular_record_runs_exactly_as_its_regular_timing() -> None:
+    regular = ReplanTiming(2, 1)
+    record = [[i, 0 if i == 0 else i + 1] for i in range(0, 20, 2)]
+    runs = [run_scenario(scene(), Marked(), SimConfig(steps=30, timing=t))
+            for t in (regular, PlanSchedule.from_record(record, then=regular))]
+    assert marks(runs[0].plans) == marks(runs[1].plans)
+    assert np.array_equal(runs[0].log.ego.x, runs[1].log.ego.x)  # the same code path: bit for bit
+
+
+def test_the_world_nodes_record_becomes_a_schedule() -> None:
+    # step 0 is republished until the first plan comes: two plans from it, the second drove
+    sched = PlanSchedule.from_record([[0, -1], [0, 0], [2, 3], [4, -1], [6, 6]], then=ReplanTiming(2, 0))
+    assert sched.plans == ((0, 0), (2, 3), (4, None), (6, 6)) and sched.delays() == [0, 1, 0]
+    assert sched.replans_at(4) and not sched.replans_at(5) and sched.replans_at(8) and not sched.replans_at(9)
+    assert sched.drives_from(4) is None and sched.drives_from(8) == 8
+    with pytest.raises(ValueError, match=r"record entry \[3\]: expected \[input step, first step driven\]"):
+        PlanSchedule.from_record([[0, 0], [3]])
+
+
+@pytest.mark.parametrize("plans,match", [
+    ((), "must start with the plan of step 0 driving at once"),
+    (((0, 1),), "must start with the plan of step 0 driving at once"),
+    (((0, 0), (3, 4), (2, 5)), "strictly increasing; got 2 after 3"),
+    (((0, 0), (3, 2)), "the plan made at step 3 first drove at 2"),
+    (((0, 0), (2, 4), (3, 4)), "the plan made at step 3 first drove at 4; it must be an integer >= 3 and after "
+                               "the previous plan's 4"),
+])
+def test_bad_schedules_are_refused_with_the_plan(plans: tuple, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        PlanSchedule(plans)

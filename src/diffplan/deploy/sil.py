@@ -146,6 +146,8 @@ class EpisodeResult(Outcome):
     late_ticks: int
     latency_ms: tuple[float, ...]
     rejected: dict[str, int]
+    #: per accepted plan, (its input iteration, the iteration it first drove or -1): the world node's record
+    plan_steps: tuple[tuple[int, int], ...] = ()
 
     @property
     def planner_hz(self) -> float:
@@ -412,7 +414,8 @@ def judge(sim_log: SimulationLog, rec: dict[str, Any]) -> EpisodeResult:
         sim_s=float(sim_log.timestamps[-1]), wall_s=float(rec["wall_s"]), trajectories=int(rec["trajectories"]),
         planner_sessions=int(rec["planner_sessions"]), stale_steps=int(rec["stale_steps"]),
         fallback_steps=int(rec["fallback_steps"]), late_ticks=int(rec["late_ticks"]),
-        latency_ms=tuple(rec["latency_ms"]), rejected=dict(rec["rejected"]))
+        latency_ms=tuple(rec["latency_ms"]), rejected=dict(rec["rejected"]),
+        plan_steps=tuple((int(made), int(drove)) for made, drove in rec.get("plan_steps", ())))
 
 
 def _pct(values: Sequence[float], q: float) -> float | None:
@@ -482,7 +485,7 @@ def summarize(episodes: Sequence[EpisodeResult], planner_stats: Sequence[dict[st
         "llm_kill_recovered": None,
         "launch_failure": launch.failure or None,
         "namespace": run.deploy.namespace,
-        "per_scenario": [{k: v for k, v in e.__dict__.items() if k != "latency_ms"} | {
+        "per_scenario": [{k: v for k, v in e.__dict__.items() if k not in ("latency_ms", "plan_steps")} | {
             "planner_hz": e.planner_hz, "latency_ms_p50": _pct(e.latency_ms, 50)} for e in episodes],
     }
 

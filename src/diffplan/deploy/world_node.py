@@ -115,6 +115,9 @@ class EpisodeStats:
     stale_steps: int = 0
     fallback_steps: int = 0
     latency_ms: list[float] = field(default_factory=list)
+    #: per accepted plan: [the iteration it was planned from, the iteration it first drove or -1 when a
+    #: newer plan replaced it first]; ``sim.timing.PlanSchedule.from_record`` replays it in process
+    plan_steps: list[list[int]] = field(default_factory=list)
     planner_compute_ms: list[float] = field(default_factory=list)
     rejected: Counter[str] = field(default_factory=Counter)
 
@@ -175,6 +178,7 @@ class WorldNode:
                 self.trajectories.reject(why)
                 continue
             self._held, self._applied = pt, False
+            stats.plan_steps.append([pt.input_iteration, -1])
             stats.trajectories += 1
             stats.planner_sessions.add(pt.meta.session)
             stats.planner_compute_ms.append(pt.compute_s * 1e3)
@@ -205,6 +209,7 @@ class WorldNode:
             if part is not None:
                 if not self._applied:
                     stats.latency_ms.append((time.time_ns() - held.meta.stamp_ns) / 1e6)
+                    stats.plan_steps[-1][1] = iteration  # the held plan is the last accepted one
                     self._applied = True
                 if (iteration - held.input_iteration) * DT > self.cfg.stale_trajectory_s:
                     stats.stale_steps += 1

@@ -21,7 +21,7 @@ from diffplan.scenario.datatypes import DT, HISTORY_STEPS, SIM_STEPS, AgentTrack
 from diffplan.sim.controller import BicycleConfig, BicycleState, LQRConfig, track_step
 from diffplan.sim.datatypes import EgoStates, Mode, SimulationLog, VehicleParameters
 from diffplan.sim.reactive import ACTIVE, ReactiveConfig, ReactiveState, ReactiveWorld
-from diffplan.sim.timing import ReplanTiming, shift_trajectory
+from diffplan.sim.timing import ReplanTiming, Timing, shift_trajectory
 
 Controller = Literal["lqr", "perfect"]
 
@@ -48,7 +48,7 @@ class SimConfig:
     bicycle: BicycleConfig = field(default_factory=BicycleConfig)
     reactive: ReactiveConfig = field(default_factory=ReactiveConfig)
     #: when the planner is called and when its plans drive (default: every step, at once)
-    timing: ReplanTiming = field(default_factory=ReplanTiming)
+    timing: Timing = field(default_factory=ReplanTiming)
 
 
 @dataclass(frozen=True, eq=False)
@@ -219,7 +219,8 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
     ends the run; the log then holds the steps up to the failure and ``failure`` says why.
 
     At ``cfg.timing`` the planner is called only at its replanning steps, and every step executes
-    the newest plan whose latency has passed, shifted to that step (``RunResult.plans`` holds those
+    the newest plan whose latency has passed (or, at a ``PlanSchedule``, that has reached the step
+    it first drove in the recorded episode), shifted to that step (``RunResult.plans`` holds those
     executed parts, ``planner_ms`` one time per call)."""
     world = SimWorld(scenario, cfg)
     timing = cfg.timing
@@ -228,7 +229,7 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
     observations = [world.observe(states[0])]
     times: list[float] = []
     plans: list[Trajectory] = []
-    pending: list[tuple[int, Trajectory]] = []  # (planned at, plan), oldest first
+    pending: list[tuple[int, int, Trajectory]] = []  # (drives from, planned at, plan), oldest first
     held: tuple[int, Trajectory] | None = None
     failure = ""
     for j in range(world.steps):
@@ -236,7 +237,7 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
             inp = history_input(world, states, observations)
             t0 = time.perf_counter()
             try:
-                pending.append((j, planner.compute_trajectory(inp).validate()))
+                plan = planner.compute_trajectory(inp).validate()
             except PlannerError as exc:
                 failure = f"planner returned an unusable trajectory at t={inp.time_s:.1f} s: {exc}"
             except Exception as exc:  # a planner bug must not end the evaluation of other scenarios
@@ -244,9 +245,13 @@ def run_scenario(scenario: Scenario, planner: Planner, cfg: SimConfig = SimConfi
             times.append((time.perf_counter() - t0) * 1e3)
             if failure:
                 break
+            start = timing.drives_from(j)
+            if start is not None:  # None: a recorded plan that a newer one replaced before it drove
+                pending.append((start, j, plan))
         # the first plan drives at once (a deployed world waits for it); later ones after their latency
-        while pending and (held is None or pending[0][0] + timing.latency_steps <= j):
-            held = pending.pop(0)
+        while pending and (held is None or pending[0][0] <= j):
+            _, made, newest = pending.pop(0)
+            held = (made, newest)
         assert held is not None  # step 0 always plans
         traj = shift_trajectory(held[1], held[0], j)
         if traj is None:
