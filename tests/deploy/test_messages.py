@@ -212,6 +212,8 @@ def test_deploy_config_json_round_trip_and_bad_values() -> None:
         DeployConfig(domain_id=300)
     with pytest.raises(DataError, match="planner_hz"):
         DeployConfig(planner_hz=0.0)
+    with pytest.raises(DataError, match=r"planner_warmup.*must be true or false"):
+        DeployConfig.from_json('{"planner_warmup": "yes"}')
 
 
 def test_lane_kind_and_unique_ids_are_checked() -> None:

@@ -91,3 +91,36 @@ def test_inputs_pair_by_iteration_and_drop_older_or_foreign_frames() -> None:
     newest = asm.newest()
     assert newest is not None and newest[0].iteration == 3
     assert np.array_equal(newest[0].ego_history.x, inputs[3].ego_history.x)
+
+
+def test_warm_up_plans_once_from_the_worlds_first_state_and_initialises_again() -> None:
+    from diffplan.deploy.planner_node import warm_up
+    from diffplan.planning.interface import PlannerInitialization, PlannerInput, Trajectory
+
+    class Counting(IDMPlanner):
+        def __init__(self) -> None:
+            super().__init__()
+            self.events: list[str] = []
+            self.inputs: list[PlannerInput] = []
+
+        def initialize(self, init: PlannerInitialization) -> None:
+            self.events.append("init")
+            super().initialize(init)
+
+        def compute_trajectory(self, inp: PlannerInput) -> Trajectory:
+            self.events.append("plan")
+            self.inputs.append(inp)
+            return super().compute_trajectory(inp)
+
+    scn = free_road()
+    world = SimWorld(scn, SimConfig(mode="reactive"))
+    init = world.initialization()
+    planner = Counting()
+    planner.initialize(init)
+    warm_up(planner, scn, init)
+    assert planner.events == ["init", "plan", "init"]  # the warm-up's state does not carry into the episode
+    # its input is the one the world node publishes first: the scenario's state at t = 0
+    (inp,) = planner.inputs
+    expected = log_replay_inputs(scn, 1)[0]
+    assert inp.iteration == 0 and np.array_equal(inp.ego_history.x, expected.ego_history.x)
+    assert np.array_equal(inp.agents.x, expected.agents.x)

@@ -77,7 +77,10 @@ class DeployConfig:
     tracks it from the current time on. ``late_message_s``: a message whose stamp is older than this
     when it arrives is dropped as late. ``feature_max_age_s``: an older semantic feature is not used
     (the longest LLM reuse is 29 frames, 2.9 s). ``world_timeout_s``: planner and LLM nodes exit
-    when they hear nothing from a world they heard before for this long.
+    when they hear nothing from a world they heard before for this long. ``planner_warmup``: the
+    planner node plans once from the scenario's state at t = 0 before it reports ready, so that an
+    episode's first plan does not pay for the planner's first call in the process (a learned
+    planner's takes 150-350 ms on two cores, over the 0.2 s deadline).
     """
 
     domain_id: int = 0
@@ -93,6 +96,7 @@ class DeployConfig:
     reply_timeout_s: float = 10.0
     fallback_decel: float = 3.0
     max_message_bytes: int = 16 * 2**20
+    planner_warmup: bool = True
     limits: Limits = field(default_factory=Limits)
 
     def __post_init__(self) -> None:
@@ -106,6 +110,8 @@ class DeployConfig:
                      "fallback_decel"):
             if not getattr(self, name) > 0:
                 raise DataError(src, name, getattr(self, name), "must be positive")
+        if not isinstance(self.planner_warmup, bool):
+            raise DataError(src, "planner_warmup", self.planner_warmup, "must be true or false")
         if self.max_message_bytes < 2**16:
             raise DataError(src, "max_message_bytes", self.max_message_bytes, "must be at least 64 KiB")
 

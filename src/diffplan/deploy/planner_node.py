@@ -41,6 +41,8 @@ from diffplan.deploy.world_node import write_json
 from diffplan.errors import DiffplanError
 from diffplan.evaluation.planners import PlannerSpec, build_planner, parse_options
 from diffplan.planning.interface import Planner, PlannerInitialization
+from diffplan.scenario.datatypes import Scenario
+from diffplan.sim.simulator import SimConfig, SimWorld, history_input
 
 log = logging.getLogger("diffplan.deploy.planner")
 
@@ -73,6 +75,16 @@ class PlannerStats:
     def as_dict(self) -> dict[str, Any]:
         d = {k: v for k, v in self.__dict__.items() if k != "rejected"}
         return {**d, "deadline_misses": self.deadline_misses, "rejected": dict(self.rejected), "pid": os.getpid()}
+
+
+def warm_up(planner: Planner, scenario: Scenario, init: PlannerInitialization) -> None:
+    """Plan once from the scenario's state at t = 0 (the world's first state) and initialise the
+    planner again, so that its first call in this process (torch's lazy set-up, first allocations)
+    is not an episode's first plan."""
+    world = SimWorld(scenario, SimConfig(mode="reactive"))
+    state = world.initial_state()
+    planner.compute_trajectory(history_input(world, [state], [world.observe(state)]))
+    planner.initialize(init)
 
 
 class PlannerNode:
@@ -126,8 +138,11 @@ class PlannerNode:
         try:
             scenario = self.library.get(info.ref)
             planner = build_planner(self.spec, scenario)
-            planner.initialize(PlannerInitialization(scenario_id=scenario.id, map=scenario.map, route=info.route,
-                                                     goal=info.goal, vehicle=info.vehicle))
+            init = PlannerInitialization(scenario_id=scenario.id, map=scenario.map, route=info.route, goal=info.goal,
+                                         vehicle=info.vehicle)
+            planner.initialize(init)
+            if self.cfg.planner_warmup:
+                warm_up(planner, scenario, init)
         except Exception as exc:  # a bad scenario or planner fails this episode, not the node
             log.error("episode %d (%s): planner initialisation failed: %s", info.episode, info.ref.scenario_id, exc)
             self.stats.failures += 1
