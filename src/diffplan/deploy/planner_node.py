@@ -19,6 +19,7 @@ The node exits when the world announces SHUTDOWN, when a world it heard goes sil
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import os
 import signal
@@ -149,6 +150,12 @@ class PlannerNode:
             self._status(msg.PlannerState.FAILED, f"initialisation failed: {type(exc).__name__}: {exc}")
             return
         self.planner = planner
+        # what the episode keeps (the model, the scenario and its map) is collected around once here and
+        # moved out of the collector's reach, so that a full collection does not walk it mid-episode;
+        # the last episode's is let back in first, so that its garbage cycles are freed
+        gc.unfreeze()
+        gc.collect()
+        gc.freeze()
         self.stats.episodes += 1
         self.stats.init_s.append(time.perf_counter() - t0)
         self._status(msg.PlannerState.READY)
