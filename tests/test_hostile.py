@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import shutil
 import tracemalloc
+import warnings
 import zipfile
 from dataclasses import replace
 from pathlib import Path
@@ -240,6 +241,20 @@ def test_fuzz_av2_sensor_values(av2_root: Path, tmp_path: Path, which: str, colu
     if column in table.column_names:
         pf.write_feather(_corrupt_table(table, column, row, value), folder / which)
     _load_or_data_error(av2_sensor.load_recording, folder)
+
+
+@pytest.mark.parametrize("value", [1e308, -1e30])
+def test_an_av2_sensor_coordinate_too_large_is_refused_without_overflow(av2_root: Path, tmp_path: Path,
+                                                                      value: float) -> None:
+    # found by the fuzz test: a huge finite tx_m loaded, with overflow warnings and infinite velocities
+    folder = tmp_path / "log"
+    shutil.copytree(av2_root / "sensor_7fab2350", folder, dirs_exist_ok=True)
+    table = pf.read_table(folder / "annotations.feather")
+    pf.write_feather(_corrupt_table(table, "tx_m", 0.5, value), folder / "annotations.feather")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(DataError, match=r"tx_m.*beyond ±1e\+09 at row"):
+            av2_sensor.load_recording(folder)
 
 
 @pytest.fixture(scope="module")

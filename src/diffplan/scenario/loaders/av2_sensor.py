@@ -61,6 +61,9 @@ CITIES = {"ATX": "austin", "DTW": "dearborn", "MIA": "miami", "PAO": "palo-alto"
 _POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
 _ANN_COLUMNS = ("timestamp_ns", "track_uuid", "category", "length_m", "width_m", "height_m",
                 "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m", "num_interior_pts")
+#: no coordinate (m), size (m) or quaternion component of a log is this large; beyond it a value is
+#: corrupted, and differences of two such coordinates would overflow
+MAX_ABS_VALUE = 1e9
 _MAP_NAME = re.compile(r"log_map_archive_(?P<log>[0-9a-f-]+)____(?P<city>[A-Z]+)_city_\d+\.json$")
 
 
@@ -94,9 +97,11 @@ def _read_feather(path: Path, columns: tuple[str, ...]) -> dict[str, NDArray[np.
         if kinds[name] != "iuf":
             continue
         arr = cols[name].astype(np.float64)
-        bad = np.flatnonzero(~np.isfinite(arr))
+        bad = np.flatnonzero(~np.isfinite(arr) | (np.abs(arr) > MAX_ABS_VALUE))
         if bad.size:
-            raise DataError(path, name, float(arr[bad[0]]), f"non-finite at row {int(bad[0])}")
+            v = float(arr[bad[0]])
+            why = "non-finite" if not np.isfinite(v) else f"beyond ±{MAX_ABS_VALUE:g}"
+            raise DataError(path, name, v, f"{why} at row {int(bad[0])}")
         cols[name] = arr
     return cols
 
