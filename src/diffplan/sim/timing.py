@@ -23,7 +23,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
+from functools import cached_property
 
 from diffplan.planning.interface import MIN_TRAJECTORY_STEPS, Trajectory
 from diffplan.scenario.datatypes import DT
@@ -54,8 +55,8 @@ class ReplanTiming:
     def replans_at(self, step: int) -> bool:
         return step % self.period_steps == 0
 
-    def drives_from(self, planned_at: int) -> int | None:
-        """The first step the plan made at ``planned_at`` may drive (None: it never drives)."""
+    def drives_from(self, planned_at: int) -> int:
+        """The first step the plan made at ``planned_at`` may drive."""
         return planned_at + self.latency_steps
 
     def describe(self) -> str:
@@ -87,7 +88,6 @@ class PlanSchedule:
 
     plans: tuple[tuple[int, int | None], ...]
     then: ReplanTiming = ReplanTiming()
-    _drives: dict[int, int | None] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not self.plans or self.plans[0] != (0, 0):
@@ -104,7 +104,10 @@ class PlanSchedule:
                                      f"it must be an integer >= {made} and after the previous plan's {last_drove}")
                 last_drove = drove
             last_made = made
-        object.__setattr__(self, "_drives", dict(self.plans))
+
+    @cached_property
+    def _drives(self) -> dict[int, int | None]:
+        return dict(self.plans)
 
     @classmethod
     def from_record(cls, record: Sequence[Sequence[int]], then: ReplanTiming = ReplanTiming()) -> PlanSchedule:
@@ -121,10 +124,6 @@ class PlanSchedule:
         return cls(tuple(plans.items()), then)
 
     @property
-    def is_default(self) -> bool:
-        return False
-
-    @property
     def last_planned(self) -> int:
         return self.plans[-1][0]
 
@@ -133,6 +132,7 @@ class PlanSchedule:
         return step in self._drives if step <= last else (step - last) % self.then.period_steps == 0
 
     def drives_from(self, planned_at: int) -> int | None:
+        """The first step the plan made at ``planned_at`` drove (None: a newer plan replaced it first)."""
         if planned_at <= self.last_planned:
             return self._drives.get(planned_at)
         return self.then.drives_from(planned_at)
