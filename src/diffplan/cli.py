@@ -103,6 +103,9 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--labels", nargs="+", help="a name per run (default: its planner)")
     p.add_argument("--allow-mixed-modes", action="store_true",
                    help="compare runs of different closed-loop modes (normally refused)")
+    p.add_argument("--paired-seeds", action="store_true",
+                   help="seed i of every group shares its training with seed i of the reference (same seed and "
+                        "initial weights): the bootstrap over seeds draws them together")
     p.add_argument("-o", "--output", type=Path, help="also write the comparison as JSON")
     p.set_defaults(func="diffplan.commands.evaluate:compare_cmd")
 

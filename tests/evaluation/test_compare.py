@@ -132,3 +132,45 @@ def test_a_seed_group_must_share_planner_mode_and_scenarios(tmp_path: Path) -> N
         read_seeds([a, _write(tmp_path / "i", "idm", A)])
     with pytest.raises(DataError, match=r"same scenarios.*missing \['s5'\], extra \['s6'\]"):
         read_seeds([a, _write(tmp_path / "b", "learned", {**{k: v for k, v in A.items() if k != "s5"}, "s6": 0.1})])
+
+
+def test_seed_groups_are_also_compared_over_seeds_and_scenarios(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from diffplan.evaluation.compare import read_seeds
+    from diffplan.evaluation.stats import seeds_and_scenarios_difference
+
+    rng = np.random.default_rng(2)
+    base = rng.uniform(0.2, 0.8, 60)
+    ids = [f"s{i}" for i in range(60)]
+
+    def group(name: str, gain: float) -> list[Path]:  # seed i adds offset i to every scenario
+        return [_write(tmp_path / f"{name}{i}", "learned", dict(zip(ids, map(float, base + o + gain))))
+                for i, o in enumerate((-0.1, 0.0, 0.1))]
+
+    m1, m2 = group("m1-", 0.0), group("m2-", 0.02)
+    pdm = _write(tmp_path / "pdm", "pdm-closed", dict(zip(ids, map(float, base))))
+    rows = compare([read_seeds(m1), read_seeds(m2), read_run(pdm)], paired_seeds=True)
+    assert rows[1].paired is not None and rows[1].paired.significant  # seed-averaged: +2 on every scenario
+    over = rows[1].over_seeds
+    assert over is not None and over.excludes_zero and over.low == pytest.approx(2.0)  # paired: +2 on each seed
+    assert over == seeds_and_scenarios_difference(read_seeds(m1).runs, read_seeds(m2).runs, paired_seeds=True)
+    # a single run against a group: its seeds alone are resampled, unpaired
+    assert rows[2].over_seeds == seeds_and_scenarios_difference(read_seeds(m1).runs, (read_run(pdm).scores,))
+    unpaired = compare([read_seeds(m1), read_seeds(m2)])[1].over_seeds
+    assert unpaired is not None and not unpaired.excludes_zero  # the seeds' 10-point spread swamps +2
+    assert compare([read_run(pdm), read_run(m1[0])])[1].over_seeds is None  # no seeds: no second interval
+
+    out = tmp_path / "cmp.json"
+    g1, g2 = ",".join(map(str, m1)), ",".join(map(str, m2))
+    assert main(["compare", g1, g2, "--paired-seeds", "--labels", "M1", "M2", "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "beyond the seeds' spread" in printed  # the footnote of the starred intervals
+    c = json.loads(out.read_text())
+    assert c["comparisons"][0]["significant_over_seeds"] is True
+    assert c["comparisons"][0]["difference_over_seeds"]["low"] == pytest.approx(over.low)
+    assert "paired seed by seed" in c["ci_method_over_seeds"]
+    # seed groups of different sizes cannot be paired: one line naming the run and the counts
+    assert main(["compare", g1, ",".join(map(str, m2[:2])), "--paired-seeds"]) == 2
+    assert "seeds" in capsys.readouterr().err
+    with pytest.raises(DataError, match=r"has 3 seed\(s\)"):
+        compare([read_seeds(m1), read_seeds(m2[:2])], paired_seeds=True)

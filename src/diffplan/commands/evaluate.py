@@ -166,34 +166,45 @@ def compare_cmd(args: argparse.Namespace) -> int:
         from dataclasses import replace
 
         runs = [replace(r, label=label) for r, label in zip(runs, labels, strict=True)]
-    rows = compare(runs, allow_mixed_modes=args.allow_mixed_modes)
+    rows = compare(runs, allow_mixed_modes=args.allow_mixed_modes, paired_seeds=args.paired_seeds)
     ref = rows[0]
     console = wide_console()
     table = Table(title=f"paired against {ref.run.name} ({ref.run.mode}, {ref.common.n} scenarios): "
                         "B - A per scenario, 95 % paired bootstrap CI")
     seeded = any(r.run.seed_scores for r in rows)
+    over = "over seeds" + (" (paired)" if args.paired_seeds else "") + " and scenarios [95 % CI]"
     for col in ("planner", "mode", "n common", "score [95 % CI]", *(("seeds: mean ± std",) if seeded else ()),
-                "reference on them", "difference [95 % CI]", "better / worse / same", ""):
+                "reference on them", "difference [95 % CI]", *((over,) if seeded else ()), "better / worse / same", ""):
         table.add_column(col, justify="left" if col in ("planner", "mode", "") else "right")
 
     def seeds(row: Row) -> tuple[str, ...]:
         return (row.run.seeds_text,) if seeded else ()
 
-    table.add_row(ref.run.name, ref.run.mode, str(ref.common.n), str(ref.common), *seeds(ref), "-", "-", "-",
-                  "reference")
+    def over_seeds(row: Row) -> tuple[str, ...]:
+        if not seeded:
+            return ()
+        i = row.over_seeds
+        return ("-",) if i is None else (f"{i}" + (" *" if i.excludes_zero else ""),)
+
+    table.add_row(ref.run.name, ref.run.mode, str(ref.common.n), str(ref.common), *seeds(ref), "-", "-",
+                  *over_seeds(ref), "-", "reference")
     for row in rows[1:]:
         assert row.paired is not None
         pc = row.paired
         verdict = ("better" if pc.difference.low > 0 else "worse") if pc.significant else "no significant difference"
         table.add_row(row.run.name, row.run.mode, str(pc.difference.n), str(row.common), *seeds(row),
-                      str(row.reference), str(pc.difference), f"{pc.better} / {pc.worse} / {pc.same}", verdict)
+                      str(row.reference), str(pc.difference), *over_seeds(row), f"{pc.better} / {pc.worse} / {pc.same}",
+                      verdict)
         if pc.only_a or pc.only_b:
             console.print(f"{row.run.name}: {len(pc.only_a)} scenarios only in the reference, {len(pc.only_b)} only "
                           "in this run (left out of the comparison)", markup=False, highlight=False)
     console.print(table)
+    if seeded:
+        console.print("* the interval over seeds and scenarios excludes 0: the difference holds beyond the seeds' "
+                      "spread", markup=False, highlight=False)
     if args.output:
         from diffplan.evaluation.report import write_summary
 
-        write_summary(args.output, as_dict(rows))
+        write_summary(args.output, as_dict(rows, paired_seeds=args.paired_seeds))
         console.print(f"comparison: {args.output}")
     return 0

@@ -8,7 +8,12 @@ closed-loop mode, scenarios in common) and compares each run with the first one.
 A run may be a group of seeds (``read_seeds``): the same planner trained with different seeds and
 scored on the same scenarios. Its score per scenario is the mean over the seeds, so the bootstrap
 over scenarios and the paired difference are those of the seed-averaged planner; the spread of the
-seeds' own scores (mean ± sample std) is kept beside it.
+seeds' own scores (mean ± sample std) is kept beside it. That interval is over scenarios only: it
+says how sure we are about these seeds' average, not about a new seed. When either side is a seed
+group, each comparison also carries the two-level bootstrap over seeds and scenarios
+(``stats.seeds_and_scenarios_difference``), the test of "B beats A by more than the seeds
+disagree"; with ``paired_seeds`` seed i of each group is drawn together with seed i of the
+reference (runs that share a seed and their initial weights, such as two fine-tunes of one model).
 """
 
 from __future__ import annotations
@@ -22,7 +27,14 @@ from pathlib import Path
 from typing import Any
 
 from diffplan.errors import DataError, DiffplanError
-from diffplan.evaluation.stats import Interval, PairedComparison, bootstrap_mean, mean_std_text, paired_difference
+from diffplan.evaluation.stats import (
+    Interval,
+    PairedComparison,
+    bootstrap_mean,
+    mean_std_text,
+    paired_difference,
+    seeds_and_scenarios_difference,
+)
 
 
 @dataclass(frozen=True)
@@ -35,6 +47,12 @@ class RunScores:
     scores: dict[str, float]
     label: str = ""
     seed_scores: tuple[float, ...] = ()  # a seed group's per-seed scores (× 100); () for one run
+    seed_runs: tuple[dict[str, float], ...] = ()  # a seed group's per-seed scores by scenario; () for one run
+
+    @property
+    def runs(self) -> tuple[dict[str, float], ...]:
+        """The per-seed score maps: the seeds of a group, or the run itself."""
+        return self.seed_runs or (self.scores,)
 
     @property
     def name(self) -> str:
@@ -56,6 +74,7 @@ class Row:
     common: Interval  # this run's score on the common scenarios
     reference: Interval  # the reference's score on the same scenarios
     paired: PairedComparison | None  # None for the reference itself
+    over_seeds: Interval | None = None  # B − A resampling seeds and scenarios (when a side has seeds)
 
 
 def read_run(path: str | Path) -> RunScores:
@@ -113,14 +132,23 @@ def read_seeds(paths: Sequence[str | Path]) -> RunScores:
                             f"(missing {missing[:3]}, extra {extra[:3]})")
     mean = {k: statistics.fmean(r.scores[k] for r in runs) for k in first.scores}
     seeds = tuple(100.0 * statistics.fmean(r.scores.values()) for r in runs)
-    return RunScores(first.path, first.planner, first.mode, mean, seed_scores=seeds)
+    return RunScores(first.path, first.planner, first.mode, mean, seed_scores=seeds,
+                     seed_runs=tuple(r.scores for r in runs))
 
 
-def compare(runs: Sequence[RunScores], allow_mixed_modes: bool = False) -> list[Row]:
-    """Each run against ``runs[0]`` (the reference) on the scenarios the two have in common."""
+def compare(runs: Sequence[RunScores], allow_mixed_modes: bool = False, paired_seeds: bool = False) -> list[Row]:
+    """Each run against ``runs[0]`` (the reference) on the scenarios the two have in common; with
+    ``paired_seeds`` every seed group has as many seeds as a reference group, in the same order (a
+    single run on either side is compared unpaired)."""
     if len(runs) < 2:
         raise DiffplanError(f"compare: {len(runs)} run given; it needs a reference and at least one more")
     ref = runs[0]
+    if paired_seeds:  # a single run (a rule-based planner, one seed) has no seeds to pair
+        for r in runs[1:]:
+            if min(len(r.runs), len(ref.runs)) > 1 and len(r.runs) != len(ref.runs):
+                raise DataError(r.path, "seeds", len(r.runs),
+                                f"paired seeds: the reference {ref.path} has {len(ref.runs)} seed(s); pair them "
+                                "seed by seed in the same order")
     if not allow_mixed_modes:
         for r in runs[1:]:
             if r.mode != ref.mode:
@@ -136,17 +164,23 @@ def compare(runs: Sequence[RunScores], allow_mixed_modes: bool = False) -> list[
         shared = set(common)
         # each run's interval in its own scenario order, so that on a full overlap it is the very
         # interval `diffplan evaluate` printed for it
+        pair = paired_seeds and len(ref.runs) == len(r.runs)
+        over_seeds = (seeds_and_scenarios_difference(ref.runs, r.runs, paired_seeds=pair)
+                      if len(ref.runs) > 1 or len(r.runs) > 1 else None)
         rows.append(Row(r, bootstrap_mean([v for k, v in r.scores.items() if k in shared]),
                         bootstrap_mean([v for k, v in ref.scores.items() if k in shared]),
-                        paired_difference(ref.scores, r.scores)))
+                        paired_difference(ref.scores, r.scores), over_seeds))
     return rows
 
 
-def as_dict(rows: Sequence[Row]) -> dict[str, Any]:
+def as_dict(rows: Sequence[Row], paired_seeds: bool = False) -> dict[str, Any]:
     ref = rows[0].run
     out: dict[str, Any] = {"reference": {"path": str(ref.path), "planner": ref.name, "mode": ref.mode,
                                          "score": rows[0].common.as_dict(), "seed_scores": list(ref.seed_scores)},
                            "ci_method": "paired percentile bootstrap over common scenarios, 10000 resamples, seed 0",
+                           "ci_method_over_seeds": "two-level percentile bootstrap over seeds ("
+                                                   + ("paired seed by seed" if paired_seeds else "each group's own")
+                                                   + ") and common scenarios, 10000 resamples, seed 0",
                            "comparisons": []}
     for row in rows[1:]:
         assert row.paired is not None
@@ -156,6 +190,8 @@ def as_dict(rows: Sequence[Row]) -> dict[str, Any]:
             "seed_scores": list(row.run.seed_scores),
             "num_common": pc.difference.n, "score": row.common.as_dict(), "reference_score": row.reference.as_dict(),
             "difference": pc.difference.as_dict(), "significant": pc.significant,
+            "difference_over_seeds": None if row.over_seeds is None else row.over_seeds.as_dict(),
+            "significant_over_seeds": None if row.over_seeds is None else row.over_seeds.excludes_zero,
             "better": pc.better, "worse": pc.worse, "same": pc.same,
             "only_reference": list(pc.only_a), "only_this": list(pc.only_b)})
     return out
