@@ -108,3 +108,65 @@ def test_the_generalization_table_breaks_scores_down_by_test_group(tmp_path: Pat
     assert mw["test_groups"]["urban"]["scenarios"] == 2
     (png,) = write_plots(TABLES["generalization"], outs, tmp_path)
     assert png.name == "generalization_heatmap.png" and png.stat().st_size > 10_000
+
+
+def test_each_table_reports_its_claims_as_paired_comparisons(tmp_path: Path) -> None:
+    """Hand-computed: M1 against M0 on four scenarios, two seeds each; M2 has no per-scenario scores."""
+    from diffplan.evaluation.stats import paired_difference, seeds_and_scenarios_difference
+
+    cells = [c for c in table_cells("components", 2) if c.variant in ("M0", "M1", "M2")]
+    per = {("M0", 0): {"a": 0.2, "b": 0.4, "c": 0.6, "d": 0.8}, ("M0", 1): {"a": 0.4, "b": 0.4, "c": 0.6, "d": 0.6},
+           ("M1", 0): {"a": 0.5, "b": 0.5, "c": 0.6, "d": 0.9}, ("M1", 1): {"a": 0.5, "b": 0.3, "c": 0.6, "d": 0.9}}
+    outs = []
+    for c in cells:
+        for m in c.modes:
+            scores = per.get((c.variant, c.seed))
+            s = summary(50.0) | ({"scenario_scores": scores} if scores else {})
+            outs.append(Outcome(c, m, f"{c.variant}{c.seed}{m}", s, {"train_samples": 100}, False))
+    md = write_table(TABLES["components"], outs, tmp_path, {"profile": "full", "seeds": 2, "machine": MACHINE})
+    text = md.read_text()
+    r = text[text.index("Paired comparisons, reactive (CLS-R)"):]
+    rows = [[c.strip() for c in ln.split("|")[1:-1]] for ln in r.splitlines() if ln.startswith("| M")]
+    # only M1 - M0 can be answered: M2 has no per-scenario scores, the others no outcomes
+    assert [row[:2] for row in rows] == [["M1", "M0"]]
+    # seed means M1: a .5 b .4 c .6 d .9; M0: a .3 b .4 c .6 d .7 -> differences +20, 0, 0, +20: mean +10
+    diff, over, bws, paper = rows[0][2:]
+    assert diff.startswith("10.00 [") and bws == "2 / 0 / 2" and paper == "+5.17"  # 65.60 - 60.43
+    m0 = [per[("M0", 0)], per[("M0", 1)]]
+    m1 = [per[("M1", 0)], per[("M1", 1)]]
+    assert over == str(seeds_and_scenarios_difference(m0, m1))
+    nr = text[text.index("Paired comparisons, non-reactive"):text.index("**reactive (CLS-R)**")]
+    (nr_row,) = [ln for ln in nr.splitlines() if ln.startswith("| M1 | M0")]
+    assert nr_row.split("|")[-2].strip() == "-"  # the paper has no CLS-NR ablation
+    data = json.loads((tmp_path / "components.json").read_text())
+    c_nr, c_r = data["comparisons"]
+    assert c_nr["mode"] == "nonreactive" and c_nr["paper_difference"] is None
+    assert (c_r["b"], c_r["a"], c_r["mode"], c_r["better"], c_r["same"]) == ("M1", "M0", "reactive", 2, 2)
+    expected = paired_difference({"a": .3, "b": .4, "c": .6, "d": .7}, {"a": .5, "b": .4, "c": .6, "d": .9})
+    assert c_r["difference"]["low"] == pytest.approx(expected.difference.low)
+    assert c_r["significant"] is expected.significant and c_r["paper_difference"] == pytest.approx(5.17)
+
+
+def test_the_generalization_comparisons_are_per_test_group() -> None:
+    from diffplan.experiments.tables import collect, table_comparisons
+
+    cells = [c for c in table_cells("generalization", 1) if c.variant in ("all", "urban")]
+    sources = {"a": "commonroad-highd", "c": "commonroad-sind", "d": "commonroad-sind"}
+    per = {"all": {"a": 0.5, "c": 0.5, "d": 0.5}, "urban": {"a": 0.0, "c": 0.9, "d": 0.7}}
+    outs = [Outcome(c, m, f"{c.variant}{m}", summary(50.0) | {"scenario_scores": per[c.variant],
+                                                                "scenario_sources": sources}, {}, False)
+            for c in cells for m in c.modes]
+    found = table_comparisons(TABLES["generalization"], collect(TABLES["generalization"], outs))
+    nr = {(c.b, c.a, c.group): c for c in found if c.mode == "nonreactive"}
+    assert sorted(nr) == [("urban", "all", "all"), ("urban", "all", "motorway"), ("urban", "all", "urban")]
+    assert nr[("urban", "all", "urban")].paired.difference.mean == pytest.approx(30.0)  # +40, +20
+    assert nr[("urban", "all", "motorway")].paired.difference.mean == pytest.approx(-50.0)
+    assert nr[("urban", "all", "all")].over_seeds is None  # one seed a side: nothing to resample over seeds
+
+
+def test_every_comparison_names_rows_of_its_table() -> None:
+    from diffplan.experiments.cells import Row, TableDef
+
+    with pytest.raises(ValueError, match="must name two different rows"):
+        TableDef("t", "T", ("reactive",), "score", (Row("A", "a"), Row("B", "b")), comparisons=(("A", "C"),))
+    assert all(t.comparisons for t in TABLES.values())

@@ -180,6 +180,15 @@ class TableDef:
     columns: str  # "metrics" (score + metric columns), "runtime" (score + ms per step), "score"
     rows: tuple[Row, ...]
     label_header: str = "Description"
+    #: the claims the table tests: (B, A) row variants, each reported as the paired difference B − A
+    comparisons: tuple[tuple[str, str], ...] = ()
+
+    def __post_init__(self) -> None:
+        variants = {r.variant for r in self.rows}
+        for pair in self.comparisons:
+            if not set(pair) <= variants or pair[0] == pair[1]:
+                raise ValueError(f"table {self.name}: comparison {pair} must name two different rows of "
+                                 f"{sorted(variants)}")
 
 
 def _p(nr: float | None = None, r: float | None = None, ms: float | None = None) -> dict[str, tuple[float,
@@ -211,7 +220,10 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
                      _p(75.47, 68.50)),
                  Row("PLUTO", "our M0 + PLUTO's post-processing (post=pdm)", _p(80.82, 76.88)),
                  Row("Ours", "our M3", _p(83.63, 78.29)),
-             ), label_header="Method"),
+             ), label_header="Method",
+             comparisons=(*(("Ours", v) for v in ("PDM-Closed", "PLUTO", "Diffusion Planner", "AsyncDriver",
+                                                  "PLUTO w/o refine", "PlanTF", "UrbanDriver", "IDM")),
+                          ("PLUTO", "PLUTO w/o refine"), ("PDM-Closed", "IDM"))),
     # the paper reports this ablation in CLS-R; the NR half is ours (each component in both modes)
     TableDef("components", "Ablation: components (paper: effects of each component, CLS-R)", MODES, "metrics", (
         Row("M0", "IL Planner", _p(r=60.43)),
@@ -223,13 +235,14 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
         Row("M3", "M2 + AsyncLLM (Ours)", _p(r=78.29)),
         # ours, not in the paper: the paper's pretrained LLaMA + LoRA in place of the randomly initialised `small`
         Row("M3" + SMOLLM2, "M3 with pretrained SmolLM2-135M-Instruct + LoRA as the LLM", absent=_SMOLLM2_ABSENT),
-    ), label_header="Model"),
+    ), label_header="Model", comparisons=(("M1", "M0"), ("M1+Opt", "M1"), ("M2", "M1"), ("M2", "M1+Opt"),
+                                          ("M3*", "M2"), ("M3", "M2"), ("M3", "M3*"), ("M3" + SMOLLM2, "M3"))),
     TableDef("residuals", "Ablation: residual categories of the differentiable optimizer (CLS-R)", R, "metrics", (
         Row("R0", "None, full residual set", _p(r=75.19)),
         Row("R1", "Efficiency residuals", _p(r=60.83)),
         Row("R2", "Comfort residuals", _p(r=66.93)),
         Row("R3", "Safety residuals", _p(r=65.69)),
-    ), label_header="Removed residual category"),
+    ), label_header="Removed residual category", comparisons=(("R1", "R0"), ("R2", "R0"), ("R3", "R0"))),
     TableDef("schedules", "Ablation: LLM update schedules (CLS-R, runtime per planning step)", R, "runtime", (
         Row("every-step", "Synchronous LLM, every step", _p(r=80.46, ms=477)),
         Row("fixed-3", "Fixed high frequency LLM, 3 frames", _p(r=79.61, ms=237)),
@@ -240,7 +253,9 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
           for v, label in (("every-step", "Synchronous LLM"), ("fixed-3", "Fixed LLM, 3 frames"),
                            ("fixed-9", "Fixed LLM, 9 frames"), ("fixed-29", "Fixed LLM, 29 frames"),
                            ("adaptive", "Complexity-aware AsyncLLM"))),
-    ), label_header="Model, interval"),
+    ), label_header="Model, interval",
+        comparisons=(*(("adaptive", v) for v in ("every-step", "fixed-3", "fixed-9", "fixed-29")),
+                     *((v + SMOLLM2, v) for v in ("every-step", "fixed-3", "fixed-9", "fixed-29", "adaptive")))),
     TableDef("scheduler", "Ablation: the complexity-aware scheduler (CLS-R, runtime per planning step)", R,
              "runtime", (
                  Row("adaptive", "Default scheduler (0.35, 0.65)", _p(r=78.29, ms=172)),
@@ -250,7 +265,10 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
                  Row("without-conflicts", "w/o interaction factor", _p(r=72.57, ms=138)),
                  Row("without-navigation", "w/o navigation change factor", _p(r=75.21, ms=155)),
                  Row("without-variation", "w/o scene variation factor", _p(r=76.46, ms=163)),
-             ), label_header="Setting"),
+             ), label_header="Setting",
+             comparisons=tuple((v, "adaptive") for v in ("adaptive-low", "adaptive-high", "without-ttc",
+                                                         "without-conflicts", "without-navigation",
+                                                         "without-variation"))),
     TableDef("augmentation", "Ablation: surrounding-agent-centric augmentation (M1, CLS-R)", R, "score", (
         Row("random", "Selection rule: random selection", _p(r=61.35)),
         Row("interaction", "Selection rule: interaction-aware selection", _p(r=65.60)),
@@ -259,7 +277,8 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
         Row("r=50", "Screening radius r = 50 m", _p(r=65.60)),
         Row("r=75", "Screening radius r = 75 m", _p(r=65.83)),
         Row("r=100", "Screening radius r = 100 m", _p(r=66.13)),
-    ), label_header="Group: setting"),
+    ), label_header="Group: setting",
+        comparisons=(("interaction", "random"), *((f"r={r}", "r=50") for r in (15, 25, 75, 100)))),
     # ours, not in the paper: does a planner trained on one kind of traffic drive in another?
     TableDef("generalization", "Cross-dataset generalisation: M1 trained on one source group, tested on each",
              MODES, "groups", (
@@ -269,7 +288,8 @@ TABLES: dict[str, TableDef] = {t.name: t for t in (
                  Row("ego-logged", "ego-vehicle logs: nuScenes, Waymo, Argoverse 2"),
                  Row("sumo", "SUMO traffic on real city networks"),
                  Row("PDM-Closed", "rule-based reference (nothing trained)"),
-             ), label_header="Trained on"),
+             ), label_header="Trained on",
+             comparisons=(*((v, "all") for v in ("urban", "motorway", "ego-logged", "sumo")), ("all", "PDM-Closed"))),
 )}
 
 #: the screening radii of the augmentation table's sweep, in row order

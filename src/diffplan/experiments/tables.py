@@ -9,6 +9,13 @@ a row we have no planner for (``Row.absent``, so far only in the baselines table
 its reason, beside the paper's number. The generalisation table (``columns`` "groups") has a
 column per test group (``scenario.sources.SOURCE_GROUPS`` of each test scenario's source): the
 row's score on that group's scenarios, mean ± std over seeds, with its bootstrap interval.
+
+Below each mode's table come the paired comparisons the table tests (``TableDef.comparisons``):
+per pair B − A, the paired bootstrap over the scenarios both rows ran (each row's per-scenario
+score averaged over its seeds), better / worse / same, and the two-level bootstrap over seeds and
+scenarios (``stats.seeds_and_scenarios_difference``) that says whether the difference holds
+beyond the seeds' spread. The rows' seeds are trained independently, so they are not paired. The
+generalisation table compares on every test group and on all of them.
 """
 
 from __future__ import annotations
@@ -21,7 +28,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from diffplan.evaluation.stats import Interval, bootstrap_mean, mean_std, mean_std_text
+from diffplan.evaluation.stats import (
+    Interval,
+    PairedComparison,
+    bootstrap_mean,
+    mean_std,
+    mean_std_text,
+    paired_difference,
+    seeds_and_scenarios_difference,
+)
 from diffplan.experiments.cells import TableDef
 from diffplan.scenario.sources import SOURCE_GROUPS, group_of
 
@@ -152,6 +167,89 @@ def _group_cell(r: RowValues, group: str) -> str:
     return text if ci is None else f"{text} [{ci.low:.2f}, {ci.high:.2f}]"
 
 
+@dataclass(frozen=True)
+class RowComparison:
+    """B − A for two rows of one mode on the scenarios (of ``group``, or all) that every seed of both
+    ran: the seed-averaged paired comparison and, when a side has several seeds, the interval over
+    seeds and scenarios."""
+
+    b: str
+    a: str
+    mode: str
+    group: str
+    paired: PairedComparison
+    over_seeds: Interval | None
+    paper: float | None  # the paper's B − A in this mode, where it reports both rows
+
+    def to_dict(self) -> dict[str, Any]:
+        pc = self.paired
+        return {"b": self.b, "a": self.a, "mode": self.mode, "test_group": self.group,
+                "difference": pc.difference.as_dict(), "significant": pc.significant,
+                "better": pc.better, "worse": pc.worse, "same": pc.same,
+                "difference_over_seeds": None if self.over_seeds is None else self.over_seeds.as_dict(),
+                "significant_over_seeds": None if self.over_seeds is None else self.over_seeds.excludes_zero,
+                "paper_difference": self.paper}
+
+
+def _seed_scores(r: RowValues, group: str) -> list[dict[str, float]] | None:
+    """Per seed, the row's scores in [0, 1] by scenario id (of ``group``; "all": every one); None when
+    a summary holds no per-scenario scores."""
+    if not r.summaries or any(not isinstance(s.get("scenario_scores"), dict) for s in r.summaries):
+        return None
+    if group == "all":
+        return [{i: float(v) for i, v in s["scenario_scores"].items()} for s in r.summaries]
+    return _group_members(r, group)
+
+
+def compare_rows(b: RowValues, a: RowValues, group: str = "all") -> RowComparison | None:
+    """B − A on the scenarios every seed of both rows ran; None when a row has no per-scenario
+    scores or the two share no scenario."""
+    sb, sa = _seed_scores(b, group), _seed_scores(a, group)
+    if not sb or not sa:
+        return None
+    common = set.intersection(*(set(m) for m in (*sa, *sb)))
+    if not common:
+        return None
+    mean_b = {i: float(np.mean([m[i] for m in sb])) for i in common}
+    mean_a = {i: float(np.mean([m[i] for m in sa])) for i in common}
+    over = seeds_and_scenarios_difference(sa, sb) if len(sa) > 1 or len(sb) > 1 else None
+    paper = b.paper[0] - a.paper[0] if b.paper and a.paper else None
+    return RowComparison(b.variant, a.variant, b.mode, group, paired_difference(mean_a, mean_b), over, paper)
+
+
+def table_comparisons(table: TableDef, rows: Sequence[RowValues]) -> list[RowComparison]:
+    """The table's comparisons that its outcomes can answer, per mode (and per test group of the
+    generalisation table, then over all of them)."""
+    by = {(r.variant, r.mode): r for r in rows}
+    out = []
+    for mode in table.modes:
+        groups = [g for g, _ in test_groups([r for r in rows if r.mode == mode])] if table.columns == "groups" else []
+        for b, a in table.comparisons:
+            rb, ra = by.get((b, mode)), by.get((a, mode))
+            if rb is None or ra is None or rb.absent or ra.absent:
+                continue
+            for g in (*groups, "all"):
+                c = compare_rows(rb, ra, g)
+                if c is not None:
+                    out.append(c)
+    return out
+
+
+def _comparisons_markdown(comparisons: Sequence[RowComparison], groups: bool) -> str:
+    head = ["B", "A", *(("test group",) if groups else ()), "B − A [95 % CI]", "over seeds and scenarios [95 % CI]",
+            "better / worse / same", "paper B − A"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join("---" if i < 2 + groups else "---:"
+                                                         for i in range(len(head))) + "|"]
+    for c in comparisons:
+        d, o = c.paired.difference, c.over_seeds
+        diff = f"**{d}**" if c.paired.significant else str(d)
+        over = "-" if o is None else (f"**{o}**" if o.excludes_zero else str(o))
+        lines.append("| " + " | ".join([c.b, c.a, *((c.group,) if groups else ()), diff, over,
+                                        f"{c.paired.better} / {c.paired.worse} / {c.paired.same}",
+                                        "-" if c.paper is None else f"{c.paper:+.2f}"]) + " |")
+    return "\n".join(lines)
+
+
 def _paper(p: tuple[float, float | None] | None, runtime: bool = False) -> str:
     if p is None:
         return "-"
@@ -168,8 +266,10 @@ def _label(r: RowValues) -> str:
     return f"{r.label} (absent: {r.absent})" if r.absent else r.label
 
 
-def table_markdown(table: TableDef, rows: Sequence[RowValues]) -> str:
-    """The table body(ies): one per mode for metric tables, one for the others."""
+def table_markdown(table: TableDef, rows: Sequence[RowValues],
+                   comparisons: Sequence[RowComparison] = ()) -> str:
+    """The table body(ies): one per mode for metric tables, one for the others; each mode's
+    ``comparisons`` below its table."""
     parts = []
     for mode in table.modes:
         mine = [r for r in rows if r.mode == mode]
@@ -203,6 +303,10 @@ def table_markdown(table: TableDef, rows: Sequence[RowValues]) -> str:
         lines += ["| " + " | ".join(cells) + " |" for cells in body]
         title = f"**{MODE_TITLE[mode]}**\n\n" if len(table.modes) > 1 else ""
         parts.append(title + "\n".join(lines))
+        mine_cmp = [c for c in comparisons if c.mode == mode]
+        if mine_cmp:
+            parts.append(f"Paired comparisons, {MODE_TITLE[mode]} (bold: the 95 % interval excludes 0):\n\n"
+                         + _comparisons_markdown(mine_cmp, table.columns == "groups"))
     return "\n\n".join(parts)
 
 
@@ -222,10 +326,15 @@ def write_table(table: TableDef, outcomes: Sequence[Outcome], out: Path, info: d
     else:
         note += "Paper column: the paper's nuPlan Hard20 numbers (another benchmark; compare directions, not values)."
 
-    md = f"## {table.title}\n\n{note}\n\n{table_markdown(table, rows)}\n"
+    comparisons = table_comparisons(table, rows)
+    if comparisons:
+        note += (" Paired comparisons: B − A per scenario (seeds averaged), 95 % bootstrap CI over the "
+                 "scenarios both rows ran, and over seeds and scenarios (two-level bootstrap, seeds unpaired).")
+    md = f"## {table.title}\n\n{note}\n\n{table_markdown(table, rows, comparisons)}\n"
     path = out / f"{table.name}.md"
     path.write_text(md)
     groups = table.columns == "groups"
     (out / f"{table.name}.json").write_text(json.dumps({"table": table.name, "title": table.title, **info,
-                                                        "rows": [r.to_dict(groups) for r in rows]}, indent=1))
+                                                        "rows": [r.to_dict(groups) for r in rows],
+                                                        "comparisons": [c.to_dict() for c in comparisons]}, indent=1))
     return path
