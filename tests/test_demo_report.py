@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from diffplan.commands.demo import _markdown, _paired_rows, _table_rows
+from diffplan.commands.demo import PRETRAINED, _markdown, _paired_rows, _table_rows, training_setup
 from diffplan.evaluation.runner import ScenarioResult
 from diffplan.metrics import CLS_METRICS
 
@@ -42,10 +42,11 @@ def test_paired_rows_compare_on_the_same_scenarios_and_mode() -> None:
 def test_markdown_shows_intervals_and_pairs() -> None:
     results = _results()
     info = {"data_note": "Data: x", "num_samples": 3, "augment": "interaction", "subjects": "designated",
-            "sample_every_s": 2.0, "split": {}, "epochs": 1, "run": "r", "num_scenarios": 3, "wall_s": 1.0,
-            "animation": "g.gif"}
+            "sample_every_s": 2.0, "split": {}, "preset": "tiny", "init_text": "trained from random weights",
+            "epochs": 1, "run": "r", "num_scenarios": 3, "wall_s": 1.0, "animation": "g.gif"}
     text = _markdown(_table_rows(results), _paired_rows(results), info)
     assert "3 samples (interaction augmentation, the designated ego as subject, one sample per 2 s)" in text
+    assert "tiny preset, trained from random weights, 1 epochs" in text
     assert "95 % CI" in text
     assert "| idm → learned | reactive | +25.00 |" in text
 
@@ -58,3 +59,22 @@ def test_each_learned_row_is_paired_with_the_baselines_not_with_the_other() -> N
     # per scenario B − A: a +50, b +75, c +100 -> mean 75
     assert paired[1]["difference"] == pytest.approx(75.0)
     assert (paired[1]["better"], paired[1]["worse"], paired[1]["same"]) == (3, 0, 0)
+
+
+def test_both_inits_train_with_the_standard_recipe_and_only_fine_tuning_starts_from_the_shipped_planner() -> None:
+    from diffplan.training.train import resolve_configs
+
+    (tuned_preset, tuned), (scratch_preset, scratch) = training_setup("pretrained", 2), training_setup("scratch", 5)
+    (tm, tt), (sm, st) = resolve_configs(tuned_preset, tuned, None), resolve_configs(scratch_preset, scratch, None)
+    recipe = ("batch_size", "perturb_prob", "start_repeats", "loss_velocity", "loss_velocity_form")
+    assert {k: getattr(tt, k) for k in recipe} == {k: getattr(st, k) for k in recipe}
+    assert (tt.perturb_prob, tt.start_repeats, tt.loss_velocity_form) == (0.5, 4, "relative")
+    assert tm.ego_state_dropout == sm.ego_state_dropout == 0.75
+    # fine-tuning keeps the shipped network's headings from motion; a few-minute scratch model its own
+    assert (tm.plan_heading, sm.plan_heading) == ("motion", "model")
+    assert tt.init_from == PRETRAINED and st.init_from == ""
+    assert (tt.epochs, st.epochs) == (2, 5)
+    assert tt.lr < st.lr
+    assert tt.warmup_epochs < st.warmup_epochs == 1.0
+    with pytest.raises(ValueError, match="pretrained or scratch"):
+        training_setup("imagenet", 1)

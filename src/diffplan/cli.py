@@ -64,7 +64,8 @@ def _evaluate_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=1, help="> 1 runs scenarios in that many local processes")
     p.add_argument("--ray-address", default=None,
                    help="run the scenarios on this existing Ray cluster instead (opens Ray's network listeners)")
-    p.add_argument("--checkpoint", default=None, help="run directory or checkpoint of a learned planner")
+    p.add_argument("--checkpoint", default=None, help="run directory or checkpoint of a learned planner, or "
+                   "pretrained:NAME, one shipped with the package (pretrained:sumo-tiny)")
     p.add_argument("--option", action="append", help="planner option KEY=VALUE (repeatable)")
     p.add_argument("--controller", choices=("lqr", "perfect"), default="lqr")
     p.add_argument("--replan-every", type=int, default=1, metavar="STEPS",
@@ -177,7 +178,8 @@ def _sil_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", nargs="+", required=True, help="dataset roots, recordings or scenario archives")
     p.add_argument("--scenario", nargs="+", required=True, help="scenario ids (see `diffplan data inspect`)")
     p.add_argument("--planner", default="pdm-closed", choices=PLANNER_NAMES)
-    p.add_argument("--checkpoint", default=None, help="run directory or checkpoint of a learned planner")
+    p.add_argument("--checkpoint", default=None, help="run directory or checkpoint of a learned planner, or "
+                   "pretrained:NAME, one shipped with the package (pretrained:sumo-tiny)")
     p.add_argument("--option", action="append", help="planner option KEY=VALUE (repeatable)")
     p.add_argument("--seconds", type=float, default=15.0, help="simulated seconds per scenario (real time)")
     p.add_argument("--namespace", default=None, help="topic namespace (default: a fresh private one; '' for none)")
@@ -239,7 +241,11 @@ def _demo_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, nargs="+", help="real logs instead of generated SUMO traffic")
     p.add_argument("-o", "--output", type=Path, default=Path("runs/demo"))
     p.add_argument("--minutes", type=float, default=2.0, help="minutes of SUMO traffic per network")
-    p.add_argument("--epochs", type=int, default=5, help="training epochs of the tiny planner")
+    p.add_argument("--init", choices=("pretrained", "scratch"), default="pretrained",
+                   help="fine-tune the planner shipped with the package (pretrained:sumo-tiny, trained on SUMO "
+                        "traffic none of the demo's recordings is part of) or train it from random weights")
+    p.add_argument("--epochs", type=int, default=None,
+                   help="training epochs of the tiny planner (default 2 fine-tuning, 5 from scratch)")
     p.add_argument("--max-scenarios", type=int, default=6, help="closed-loop scenarios per planner and mode")
     p.add_argument("--workers", type=int, default=2,
                    help="processes for SUMO, the feature cache and the closed-loop evaluation")

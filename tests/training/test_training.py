@@ -716,6 +716,19 @@ def test_init_from_starts_m2_from_a_trained_m1_and_refuses_another_network(cache
               progress=False)
 
 
+def test_fine_tuning_starts_from_the_shipped_planner(cache: Path, tmp_path: Path) -> None:
+    """``init_from=pretrained:sumo-tiny``, as ``diffplan demo`` trains: the standard network starts
+    with the shipped weights, every tensor of them."""
+    start = _StartWeights()
+    train("standard", cache, tmp_path / "ft", {"epochs": 1, "max_steps": 1, "batch_size": 4, "warmup_epochs": 0.0,
+                                               "init_from": "pretrained:sumo-tiny"}, progress=False, callbacks=[start])
+    shipped, _ = load_weights("pretrained:sumo-tiny")
+    assert set(shipped) <= set(start.state)
+    for k, v in shipped.items():
+        assert torch.equal(start.state[k], v), k
+    assert (tmp_path / "ft" / "model.safetensors").is_file()
+
+
 def test_train_sources_selects_the_caches_samples_and_a_bad_name_is_one_clear_error(
         cache: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     args = ["train", "--data", str(cache), "--no-progress", "--max-steps", "1", "--batch-size", "8",

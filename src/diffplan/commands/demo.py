@@ -2,9 +2,11 @@
 
 1. generate SUMO traffic on shipped networks (or use ``--data``),
 2. build the feature cache with interaction-aware augmentation, every vehicle a subject,
-3. train the tiny planner briefly (part of the ``standard`` profile's closed-loop recipe: the tiny
-   preset's state dropout, PlanTF's state perturbation, repeated start samples; the velocity loss
-   is off, as it was never measured on the demo's budget),
+3. train the tiny planner briefly: by default fine-tune the planner shipped with the package
+   (``pretrained:sumo-tiny``, trained on SUMO traffic of other networks and seeds, none of the
+   demo's recordings) on the demo's training recordings, or (``--init scratch``) train it from
+   random weights; both with the ``standard`` profile's closed-loop recipe (ego-state dropout,
+   PlanTF's state perturbation, repeated start samples, the velocity-consistency loss),
 4. evaluate it closed loop (non-reactive and reactive), raw and with PLUTO's post-processing
    (``post=pdm``, the paper's "PLUTO" row), next to IDM and PDM-Closed on scenarios cut from the
    validation recordings,
@@ -40,8 +42,29 @@ from diffplan.sim.simulator import SimConfig
 DEFAULT_SUMO = (("cross", 0), ("ingolstadt", 0), ("ingolstadt", 1))
 #: the learned planner's rows: raw ("PLUTO w/o refine.") and with PLUTO's post-processing ("PLUTO")
 LEARNED_ROWS = (("learned", ()), ("learned+post", (("post", "pdm"),)))
+#: the shipped planner ``--init pretrained`` fine-tunes (``diffplan.training.pretrained``)
+PRETRAINED = "pretrained:sumo-tiny"
+#: default training epochs per ``--init``
+DEFAULT_EPOCHS = {"pretrained": 2, "scratch": 5}
 #: the cache's subject rule (``AugmentConfig.subjects``) in the report
 SUBJECT_TEXT = {"all": "every vehicle a subject", "designated": "the designated ego as subject"}
+
+
+def training_setup(init: str, epochs: int) -> tuple[str, dict[str, Any]]:
+    """The demo's training preset and settings. Fine-tuning the shipped planner keeps the network it
+    was trained as (the ``standard`` preset: ego-state dropout 0.75, headings from motion) and its
+    closed-loop recipe (state perturbation on half the samples, every start sample 4 times, the
+    relative velocity-consistency loss), at a fifth of the learning rate with a short warm-up, as the
+    M2/M1 fine-tunes of ``docs/results.md`` do. From random weights it is the tiny preset (the
+    network's own headings: headings from motion crash a few-minute model) with the same recipe."""
+    if init == "pretrained":
+        return "standard", {"epochs": epochs, "init_from": PRETRAINED, "lr": 2e-4,
+                            "warmup_epochs": min(0.05, float(epochs))}
+    if init == "scratch":
+        return "tiny", {"epochs": epochs, "batch_size": 32, "warmup_epochs": min(1.0, float(epochs)),
+                        "perturb_prob": 0.5, "start_repeats": 4, "ego_state_dropout": 0.75,
+                        "loss_velocity": 1.0, "loss_velocity_form": "relative"}
+    raise ValueError(f"init must be pretrained or scratch, not {init!r}")
 
 
 def _stage(console: Console, text: str) -> float:
@@ -127,7 +150,8 @@ def _markdown(rows: list[dict[str, Any]], paired: list[dict[str, Any]], info: di
             f"- feature cache: {info['num_samples']} samples ({info['augment']} augmentation, "
             f"{SUBJECT_TEXT.get(info['subjects'], info['subjects'])}, one sample per "
             f"{info['sample_every_s']:g} s), train/val split by recording: {info['split']}\n"
-            f"- planner: tiny preset, {info['epochs']} epochs, run in `{info['run']}`; `learned+post` is the "
+            f"- planner: {info['preset']} preset, {info['init_text']}, {info['epochs']} epochs, "
+            f"run in `{info['run']}`; `learned+post` is the "
             "same model with PLUTO's post-processing (`--option post=pdm`: its candidates rolled out and "
             "scored by the PDM-Closed scorer)\n"
             f"- closed loop: {info['num_scenarios']} scenarios of the validation recordings, 15 s each, "
@@ -158,7 +182,16 @@ def demo_cmd(args: argparse.Namespace) -> int:
     manifest = build_dataset(data, out / "dataset", augment="interaction", radius=50.0, subjects="all",
                              sample_every=20, log=lambda s: console.print(s), workers=args.workers)
     console.print(f"{manifest.num_samples} samples; per split {manifest.per_split}")
-    _stage(console, "3/5 training the tiny planner")
+    epochs = DEFAULT_EPOCHS[args.init] if args.epochs is None else args.epochs
+    if args.init == "pretrained":
+        from diffplan.training.pretrained import load
+
+        shipped = load(PRETRAINED.removeprefix("pretrained:"))
+        init_text = (f"fine-tuned from `{PRETRAINED}` ({shipped.provenance.get('summary', 'shipped weights')})")
+        _stage(console, f"3/5 fine-tuning the shipped planner {PRETRAINED} on the demo's traffic")
+    else:
+        init_text = "trained from random weights"
+        _stage(console, "3/5 training the tiny planner from random weights")
     from diffplan.training.train import train
 
     run = out / "model"
@@ -167,12 +200,8 @@ def demo_cmd(args: argparse.Namespace) -> int:
     fresh = out / f".model-{os.getpid()}"
     shutil.rmtree(fresh, ignore_errors=True)
     try:
-        # part of the standard profile's closed-loop recipe (state perturbation on half the samples, the
-        # start samples repeated) on the tiny budget, with the tiny preset's state dropout
-        train("tiny", out / "dataset", fresh, overrides={"epochs": args.epochs, "batch_size": 32,
-                                                          "warmup_epochs": min(1.0, float(args.epochs)),
-                                                          "perturb_prob": 0.5, "start_repeats": 4},
-              progress=not args.no_progress)
+        preset, overrides = training_setup(args.init, epochs)
+        train(preset, out / "dataset", fresh, overrides=overrides, progress=not args.no_progress)
         if run.exists():
             console.print(f"replacing the previous demo model in {run}")
             shutil.rmtree(run)
@@ -227,7 +256,8 @@ def demo_cmd(args: argparse.Namespace) -> int:
     aug = manifest.options["augmentation"]
     info = {"data_note": data_note, "num_samples": manifest.num_samples, "augment": aug["mode"],
             "subjects": aug["subjects"], "sample_every_s": aug["sample_every"] * DT, "split": manifest.split,
-            "epochs": args.epochs, "run": str(run), "num_scenarios": len(scenarios),
+            "init": args.init, "preset": preset, "init_text": init_text, "epochs": epochs, "run": str(run),
+            "num_scenarios": len(scenarios),
             "wall_s": time.perf_counter() - t_start, "animation": str(gif)}
     (out / "report.md").write_text(_markdown(rows, paired, info))
     (out / "summary.json").write_text(json.dumps({"rows": rows, "paired": paired, **{k: v for k, v in info.items()

@@ -310,9 +310,12 @@ def check_weights_fit(cfg: PlannerModelConfig, numel: int, source: str | Path) -
 
 def load_weights(path: str | Path) -> tuple[dict[str, torch.Tensor], PlannerModelConfig]:
     """Model weights and config from a RUN directory, a ``.safetensors`` file or a training
-    checkpoint directory (``*.ckpt``). The config is validated and checked against the size of the
+    checkpoint directory (``*.ckpt``), or ``pretrained:NAME``, a planner shipped with the package
+    (``diffplan.training.pretrained``). The config is validated and checked against the size of the
     weights before anything is built from it (``check_weights_fit``)."""
-    p = Path(path)
+    from diffplan.training.pretrained import resolve
+
+    p = resolve(path)
     if p.is_dir() and (p / STATE_FILE).exists():
         ckpt = load_checkpoint_dir(p)
         hparams = ckpt.get("hyper_parameters", {})
