@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from diffplan.commands.demo import PRETRAINED, _markdown, _paired_rows, _table_rows, training_setup
 from diffplan.evaluation.runner import ScenarioResult
 from diffplan.metrics import CLS_METRICS
+from diffplan.training import pretrained
+from diffplan.training.module import TRAIN_PRESETS
 
 
 def _result(sid: str, value: float) -> ScenarioResult:
@@ -61,17 +65,20 @@ def test_each_learned_row_is_paired_with_the_baselines_not_with_the_other() -> N
     assert (paired[1]["better"], paired[1]["worse"], paired[1]["same"]) == (3, 0, 0)
 
 
-def test_both_inits_train_with_the_standard_recipe_and_only_fine_tuning_starts_from_the_shipped_planner() -> None:
+def test_fine_tuning_keeps_the_shipped_networks_recipe_and_only_it_starts_from_the_shipped_weights() -> None:
     from diffplan.training.train import resolve_configs
 
     (tuned_preset, tuned), (scratch_preset, scratch) = training_setup("pretrained", 2), training_setup("scratch", 5)
     (tm, tt), (sm, st) = resolve_configs(tuned_preset, tuned, None), resolve_configs(scratch_preset, scratch, None)
-    recipe = ("batch_size", "perturb_prob", "start_repeats", "loss_velocity", "loss_velocity_form")
-    assert {k: getattr(tt, k) for k in recipe} == {k: getattr(st, k) for k in recipe}
-    assert (tt.perturb_prob, tt.start_repeats, tt.loss_velocity_form) == (0.5, 4, "relative")
-    assert tm.ego_state_dropout == sm.ego_state_dropout == 0.75
-    # fine-tuning keeps the shipped network's headings from motion; a few-minute scratch model its own
-    assert (tm.plan_heading, sm.plan_heading) == ("motion", "model")
+    shipped = json.loads((pretrained.load("sumo-tiny").weights.parent / "planner-sumo-tiny.safetensors.json")
+                         .read_text())
+    assert shipped["commands"][-1].startswith(f"diffplan train --preset {tuned_preset} ")
+    for k in ("batch_size", "perturb_prob", "start_repeats", "loss_velocity", "loss_velocity_form"):
+        assert getattr(tt, k) == getattr(TRAIN_PRESETS["standard"], k), k
+    assert (tm.ego_state_dropout, tm.plan_heading) == (0.75, "motion")
+    # from scratch: the tiny preset's dropout and the network's own headings, both kept from before
+    assert (sm.ego_state_dropout, sm.plan_heading) == (0.5, "model")
+    assert (st.perturb_prob, st.start_repeats) == (0.5, 4)
     assert tt.init_from == PRETRAINED and st.init_from == ""
     assert (tt.epochs, st.epochs) == (2, 5)
     assert tt.lr < st.lr

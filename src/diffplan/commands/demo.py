@@ -3,10 +3,9 @@
 1. generate SUMO traffic on shipped networks (or use ``--data``),
 2. build the feature cache with interaction-aware augmentation, every vehicle a subject,
 3. train the tiny planner briefly: by default fine-tune the planner shipped with the package
-   (``pretrained:sumo-tiny``, trained on SUMO traffic of other networks and seeds, none of the
-   demo's recordings) on the demo's training recordings, or (``--init scratch``) train it from
-   random weights; both with the ``standard`` profile's closed-loop recipe (ego-state dropout,
-   PlanTF's state perturbation, repeated start samples, the velocity-consistency loss),
+   (``pretrained:sumo-tiny``, trained on SUMO traffic of 34 networks, none of the demo's
+   recordings) on the demo's training recordings with the ``standard`` profile's closed-loop
+   recipe, or (``--init scratch``) train the tiny preset from random weights,
 4. evaluate it closed loop (non-reactive and reactive), raw and with PLUTO's post-processing
    (``post=pdm``, the paper's "PLUTO" row), next to IDM and PDM-Closed on scenarios cut from the
    validation recordings,
@@ -52,18 +51,18 @@ SUBJECT_TEXT = {"all": "every vehicle a subject", "designated": "the designated 
 
 def training_setup(init: str, epochs: int) -> tuple[str, dict[str, Any]]:
     """The demo's training preset and settings. Fine-tuning the shipped planner keeps the network it
-    was trained as (the ``standard`` preset: ego-state dropout 0.75, headings from motion) and its
-    closed-loop recipe (state perturbation on half the samples, every start sample 4 times, the
-    relative velocity-consistency loss), at a fifth of the learning rate with a short warm-up, as the
-    M2/M1 fine-tunes of ``docs/results.md`` do. From random weights it is the tiny preset (the
-    network's own headings: headings from motion crash a few-minute model) with the same recipe."""
+    was trained as and its recipe (the ``standard`` preset: ego-state dropout 0.75, headings from
+    motion, state perturbation on half the samples, every start sample 4 times, the relative
+    velocity-consistency loss), at a fifth of the learning rate with a short warm-up, as the M2/M1
+    fine-tunes of ``docs/results.md`` do. From random weights it is the tiny preset (its network's
+    own headings: headings from motion crash a few-minute model) with the state perturbation and the
+    repeated start samples, as the demo trained before it shipped a planner (docs/results.md)."""
     if init == "pretrained":
         return "standard", {"epochs": epochs, "init_from": PRETRAINED, "lr": 2e-4,
                             "warmup_epochs": min(0.05, float(epochs))}
     if init == "scratch":
         return "tiny", {"epochs": epochs, "batch_size": 32, "warmup_epochs": min(1.0, float(epochs)),
-                        "perturb_prob": 0.5, "start_repeats": 4, "ego_state_dropout": 0.75,
-                        "loss_velocity": 1.0, "loss_velocity_form": "relative"}
+                        "perturb_prob": 0.5, "start_repeats": 4}
     raise ValueError(f"init must be pretrained or scratch, not {init!r}")
 
 
