@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import json
-
 import pytest
 
 from diffplan.commands.demo import PRETRAINED, _markdown, _paired_rows, _table_rows, training_setup
@@ -70,8 +68,7 @@ def test_fine_tuning_keeps_the_shipped_networks_recipe_and_only_it_starts_from_t
 
     (tuned_preset, tuned), (scratch_preset, scratch) = training_setup("pretrained", 2), training_setup("scratch", 5)
     (tm, tt), (sm, st) = resolve_configs(tuned_preset, tuned, None), resolve_configs(scratch_preset, scratch, None)
-    shipped = json.loads((pretrained.load("sumo-tiny").weights.parent / "planner-sumo-tiny.safetensors.json")
-                         .read_text())
+    shipped = pretrained.load("sumo-tiny").provenance
     assert shipped["commands"][-1].startswith(f"diffplan train --preset {tuned_preset} ")
     for k in ("batch_size", "perturb_prob", "start_repeats", "loss_velocity", "loss_velocity_form"):
         assert getattr(tt, k) == getattr(TRAIN_PRESETS["standard"], k), k

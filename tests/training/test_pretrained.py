@@ -3,7 +3,6 @@ demo never sees, and able to drive a road it has never seen where untrained weig
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -26,11 +25,11 @@ NAME = PRETRAINED.removeprefix(pretrained.PREFIX)
 
 def _copy_assets(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """The shipped files copied to ``tmp_path``, which the module then reads as its assets."""
-    src = pretrained.load(NAME).weights
-    for f in (src, src.with_name(src.name + ".json")):
+    shipped = pretrained.load(NAME)
+    for f in (shipped.weights, shipped.record):
         shutil.copy(f, tmp_path / f.name)
     monkeypatch.setattr(pretrained, "_assets", lambda: tmp_path)
-    return tmp_path / src.name
+    return tmp_path / shipped.weights.name
 
 
 def test_the_shipped_planner_loads_through_every_checkpoint_path() -> None:
@@ -68,7 +67,7 @@ def test_a_corrupted_file_is_refused_before_it_is_read(tmp_path: Path, monkeypat
 def test_a_bad_provenance_record_is_named(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, record: str,
                                           message: str) -> None:
     weights = _copy_assets(tmp_path, monkeypatch)
-    weights.with_name(weights.name + ".json").write_text(record)
+    pretrained.record_of(weights).write_text(record)
     with pytest.raises(CheckpointError, match=message):
         pretrained.load(NAME)
 
@@ -96,7 +95,7 @@ def test_the_shipped_planner_follows_a_lead_car_on_a_road_it_never_saw(tmp_path:
 
 
 def test_the_record_holds_what_reproduces_it() -> None:
-    record = json.loads(pretrained.load(NAME).weights.with_suffix(".safetensors.json").read_text())
+    record = pretrained.load(NAME).provenance
     for key in ("summary", "commit", "commands", "steps", "val", "parameters", "license_note"):
         assert key in record, key
     assert any("diffplan train" in c for c in record["commands"])

@@ -183,10 +183,10 @@ def demo_cmd(args: argparse.Namespace) -> int:
     console.print(f"{manifest.num_samples} samples; per split {manifest.per_split}")
     epochs = DEFAULT_EPOCHS[args.init] if args.epochs is None else args.epochs
     if args.init == "pretrained":
-        from diffplan.training.pretrained import load
+        from diffplan.training import pretrained
 
-        shipped = load(PRETRAINED.removeprefix("pretrained:"))
-        init_text = (f"fine-tuned from `{PRETRAINED}` ({shipped.provenance.get('summary', 'shipped weights')})")
+        shipped = pretrained.load(PRETRAINED.removeprefix(pretrained.PREFIX))
+        init_text = f"fine-tuned from `{PRETRAINED}` ({shipped.provenance.get('summary', 'shipped weights')})"
         _stage(console, f"3/5 fine-tuning the shipped planner {PRETRAINED} on the demo's traffic")
     else:
         init_text = "trained from random weights"

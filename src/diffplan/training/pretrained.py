@@ -36,6 +36,15 @@ class Pretrained:
     weights: Path
     provenance: dict[str, Any]
 
+    @property
+    def record(self) -> Path:
+        """The provenance record beside the weights."""
+        return record_of(self.weights)
+
+
+def record_of(weights: Path) -> Path:
+    return weights.with_name(weights.name + ".json")
+
 
 def _assets() -> Path:
     return Path(str(resources.files("diffplan") / "assets"))
@@ -46,7 +55,7 @@ def load(name: str) -> Pretrained:
     if name not in SHIPPED:
         raise CheckpointError(f"{PREFIX}{name}: no such shipped planner (shipped: {', '.join(sorted(SHIPPED))})")
     weights = _assets() / SHIPPED[name]
-    record = weights.with_name(weights.name + ".json")
+    record = record_of(weights)
     if not weights.is_file() or not record.is_file():
         raise CheckpointError(f"{PREFIX}{name}: {weights} or its record {record.name} is missing from the "
                               "installed package")
